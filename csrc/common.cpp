@@ -1,0 +1,79 @@
+#include "common.h"
+
+#include <limits>
+#include <sstream>
+
+namespace svdjac {
+
+void check_matrix(const at::Tensor& t, const char* op, const char* name) {
+  TORCH_CHECK(t.device().is_cpu(), op, "(): argument '", name,
+              "' must be a CPU tensor, got device ", t.device());
+  TORCH_CHECK(!t.is_complex(), op, "(): argument '", name,
+              "' is complex; complex inputs are not supported yet");
+  TORCH_CHECK_TYPE(t.scalar_type() == at::kFloat || t.scalar_type() == at::kDouble,
+                   op, "(): argument '", name, "' must be float32 or float64, got ",
+                   t.scalar_type());
+  TORCH_CHECK_VALUE(t.dim() >= 2, op, "(): argument '", name,
+                    "' must have at least 2 dimensions (..., M, N), got ", t.dim());
+}
+
+void check_like(const at::Tensor& t, const at::Tensor& ref, const char* op,
+                const char* name, at::IntArrayRef expected_shape) {
+  TORCH_CHECK(t.device().is_cpu(), op, "(): argument '", name, "' must be a CPU tensor");
+  TORCH_CHECK_TYPE(t.scalar_type() == ref.scalar_type(), op, "(): argument '", name,
+                   "' must have dtype ", ref.scalar_type(), ", got ", t.scalar_type());
+  TORCH_CHECK_VALUE(t.sizes() == expected_shape, op, "(): argument '", name,
+                    "' must have shape ", expected_shape, ", got ", t.sizes());
+}
+
+std::string batch_index_string(int64_t flat, at::IntArrayRef batch) {
+  std::vector<int64_t> idx(batch.size());
+  for (int64_t d = static_cast<int64_t>(batch.size()) - 1; d >= 0; --d) {
+    idx[d] = flat % batch[d];
+    flat /= batch[d];
+  }
+  std::ostringstream out;
+  out << "(";
+  for (size_t d = 0; d < idx.size(); ++d) out << (d ? ", " : "") << idx[d];
+  out << (idx.size() == 1 ? ",)" : ")");
+  return out.str();
+}
+
+at::Tensor flatten_batch(const at::Tensor& t, int64_t core) {
+  std::vector<int64_t> shape{-1};
+  for (int64_t d = t.dim() - core; d < t.dim(); ++d) shape.push_back(t.size(d));
+  // reshape(-1, ...) is ambiguous for an empty batch; compute it explicitly.
+  int64_t b = 1;
+  for (int64_t d = 0; d < t.dim() - core; ++d) b *= t.size(d);
+  shape[0] = b;
+  return t.reshape(shape);
+}
+
+Coupling coupling(const at::Tensor& S, std::optional<double> tol) {
+  const int64_t K = S.size(-1);
+  at::Tensor tau;
+  if (tol.has_value()) {
+    tau = at::full({S.size(0), 1, 1}, *tol, S.options());
+  } else {
+    const double eps = S.scalar_type() == at::kFloat
+                           ? std::numeric_limits<float>::epsilon()
+                           : std::numeric_limits<double>::epsilon();
+    // D8: relative to s_max = s_0 (descending order).
+    at::Tensor smax = K > 0 ? S.narrow(-1, 0, 1) : at::zeros({S.size(0), 1}, S.options());
+    tau = (smax * (8.0 * K * eps)).unsqueeze(-1);
+  }
+  const at::Tensor sk = S.unsqueeze(-1);  // s_k along rows
+  const at::Tensor sl = S.unsqueeze(-2);  // s_l along columns
+  const at::Tensor diff = sl - sk;
+  const at::Tensor sum = sl + sk;
+  const at::Tensor offdiag =
+      at::eye(K, S.options().dtype(at::kBool)).logical_not().unsqueeze(0);
+  const at::Tensor zero = at::zeros({}, S.options());
+  Coupling c;
+  c.E = at::where(diff.abs().gt(tau).logical_and(offdiag), diff.reciprocal(), zero);
+  c.F = at::where(sum.gt(tau).logical_and(offdiag), sum.reciprocal(), zero);
+  c.Sinv = at::where(S.gt(tau.squeeze(-1)), S.reciprocal(), zero);
+  return c;
+}
+
+}  // namespace svdjac

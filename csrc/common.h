@@ -1,0 +1,49 @@
+// Shared helpers of the svdjac CPU kernels: argument checks, the batch loop,
+// and the degeneracy-aware coupling matrices of DESIGN.md D2/D8.
+#pragma once
+
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+
+#include <optional>
+#include <string>
+
+namespace svdjac {
+
+// Checks that `t` is a real floating CPU tensor with at least two dims.
+void check_matrix(const at::Tensor& t, const char* op, const char* name);
+
+// Checks that `t` has the given dtype and leading (batch) shape.
+void check_like(const at::Tensor& t, const at::Tensor& ref, const char* op,
+                const char* name, at::IntArrayRef expected_shape);
+
+// Formats flat batch index `flat` of batch shape `batch` as "(i, j, ...)".
+std::string batch_index_string(int64_t flat, at::IntArrayRef batch);
+
+// Runs fn(begin, end) over chunks of [0, batch) with at::parallel_for. Each
+// matrix is processed independently of its chunk, so results do not depend
+// on the thread count. `work` is the cost of one matrix in flops (roughly).
+template <class Fn>
+void for_each_chunk(int64_t batch, int64_t work, const Fn& fn) {
+  if (batch == 0) return;
+  const int64_t target = 1 << 16;  // flops per task worth a thread hand-off
+  const int64_t grain = std::max<int64_t>(1, target / std::max<int64_t>(1, work));
+  at::parallel_for(0, batch, grain, fn);
+}
+
+// The coupling matrices of DESIGN.md D2 for singular values s (b, K):
+//   E_kl = 1/(s_l - s_k), F_kl = 1/(s_l + s_k) off the diagonal, each 0 where
+//   its denominator is within tau (D8), and 0 on the diagonal;
+//   Sinv_k = 1/s_k, 0 where s_k <= tau (D3).
+// tau is `tol` when given, else 8 * K * eps(dtype) * s_max per matrix.
+struct Coupling {
+  at::Tensor E;     // (b, K, K)
+  at::Tensor F;     // (b, K, K)
+  at::Tensor Sinv;  // (b, K)
+};
+Coupling coupling(const at::Tensor& S, std::optional<double> tol);
+
+// Flattens all leading dims of `t` (which has `core` trailing dims) into one.
+at::Tensor flatten_batch(const at::Tensor& t, int64_t core);
+
+}  // namespace svdjac

@@ -1,0 +1,30 @@
+// The svdjac operators (schemas in register.cpp). Shapes: A (..., M, N),
+// K = min(M, N); U (..., M, K|M), S (..., K), Vh (..., K|N, N) for
+// full_matrices false|true. All outputs are contiguous.
+#pragma once
+
+#include <ATen/ATen.h>
+
+#include <optional>
+#include <tuple>
+
+namespace svdjac {
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> svd(const at::Tensor& A, bool full_matrices);
+
+at::Tensor svd_backward(const std::optional<at::Tensor>& gU, const std::optional<at::Tensor>& gS,
+                        const std::optional<at::Tensor>& gVh, const at::Tensor& U,
+                        const at::Tensor& S, const at::Tensor& Vh, bool full_matrices,
+                        std::optional<double> tol);
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> svd_jvp(const at::Tensor& dA, const at::Tensor& U,
+                                                       const at::Tensor& S, const at::Tensor& Vh,
+                                                       bool full_matrices,
+                                                       std::optional<double> tol);
+
+// Checks U, S, Vh against each other; returns (M, N, K).
+std::tuple<int64_t, int64_t, int64_t> check_factors(const at::Tensor& U, const at::Tensor& S,
+                                                    const at::Tensor& Vh, bool full_matrices,
+                                                    const char* op);
+
+}  // namespace svdjac

@@ -1,0 +1,30 @@
+// Operator registration (TORCH_LIBRARY) and the stub Python module _C whose
+// import loads this library.
+#include <Python.h>
+#include <torch/library.h>
+
+#include "ops.h"
+
+extern "C" {
+// `import torch_svdjac._C` runs the static registrations below.
+PyObject* PyInit__C(void) {
+  static struct PyModuleDef module_def = {PyModuleDef_HEAD_INIT, "_C", nullptr, -1, nullptr};
+  return PyModule_Create(&module_def);
+}
+}
+
+TORCH_LIBRARY(svdjac, m) {
+  m.def("svd(Tensor A, bool full_matrices) -> (Tensor U, Tensor S, Tensor Vh)");
+  m.def(
+      "svd_backward(Tensor? gU, Tensor? gS, Tensor? gVh, Tensor U, Tensor S, Tensor Vh, "
+      "bool full_matrices, float? tol) -> Tensor");
+  m.def(
+      "svd_jvp(Tensor dA, Tensor U, Tensor S, Tensor Vh, bool full_matrices, float? tol) "
+      "-> (Tensor dU, Tensor dS, Tensor dVh)");
+}
+
+TORCH_LIBRARY_IMPL(svdjac, CPU, m) {
+  m.impl("svd", &svdjac::svd);
+  m.impl("svd_backward", &svdjac::svd_backward);
+  m.impl("svd_jvp", &svdjac::svd_jvp);
+}

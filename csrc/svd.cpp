@@ -1,0 +1,70 @@
+// Forward SVD through ATen/LAPACK, parallel over the batch.
+#include "common.h"
+#include "ops.h"
+
+namespace svdjac {
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> svd(const at::Tensor& A_in, bool full_matrices) {
+  check_matrix(A_in, "svd", "A");
+  const at::Tensor A = A_in.detach();
+  const int64_t M = A.size(-2), N = A.size(-1), K = std::min(M, N);
+  const at::IntArrayRef batch = A.sizes().slice(0, A.dim() - 2);
+  const at::Tensor Af = flatten_batch(A, 2);
+  const int64_t b = Af.size(0);
+
+  // Non-finite input would make LAPACK return garbage (or loop): refuse it,
+  // naming the first offending matrix.
+  if (Af.numel() > 0 && !at::isfinite(Af).all().item<bool>()) {
+    const at::Tensor bad = at::isfinite(Af).logical_not().flatten(1).any(1);
+    const int64_t first = bad.nonzero().select(1, 0)[0].item<int64_t>();
+    TORCH_CHECK_VALUE(false, "svd(): argument 'A' contains non-finite values (NaN or Inf)",
+                      batch.empty() ? std::string("")
+                                    : " in the matrix at batch index " +
+                                          batch_index_string(first, batch));
+  }
+
+  const int64_t ku = full_matrices ? M : K, kv = full_matrices ? N : K;
+  at::Tensor U = at::empty({b, M, ku}, A.options());
+  at::Tensor S = at::empty({b, K}, A.options());
+  at::Tensor Vh = at::empty({b, kv, N}, A.options());
+  if (M == 0 || N == 0) {
+    // Nothing to decompose; LAPACK is not needed for the identity blocks.
+    U.copy_(at::eye(M, ku, A.options()).expand({b, M, ku}));
+    Vh.copy_(at::eye(kv, N, A.options()).expand({b, kv, N}));
+  } else {
+    for_each_chunk(b, 4 * M * N * K, [&](int64_t begin, int64_t end) {
+      at::AutoDispatchBelowADInplaceOrView guard;
+      auto [u, s, vh] = at::linalg_svd(Af.narrow(0, begin, end - begin), full_matrices);
+      U.narrow(0, begin, end - begin).copy_(u);
+      S.narrow(0, begin, end - begin).copy_(s);
+      Vh.narrow(0, begin, end - begin).copy_(vh);
+    });
+  }
+  std::vector<int64_t> shape(batch.begin(), batch.end());
+  auto with = [&](std::initializer_list<int64_t> core) {
+    std::vector<int64_t> s = shape;
+    s.insert(s.end(), core);
+    return s;
+  };
+  return {U.view(with({M, ku})), S.view(with({K})), Vh.view(with({kv, N}))};
+}
+
+std::tuple<int64_t, int64_t, int64_t> check_factors(const at::Tensor& U, const at::Tensor& S,
+                                                    const at::Tensor& Vh, bool full_matrices,
+                                                    const char* op) {
+  check_matrix(U, op, "U");
+  check_matrix(Vh, op, "Vh");
+  const int64_t M = U.size(-2), N = Vh.size(-1), K = std::min(M, N);
+  std::vector<int64_t> batch(U.sizes().begin(), U.sizes().end() - 2);
+  auto with = [&](std::initializer_list<int64_t> core) {
+    std::vector<int64_t> s = batch;
+    s.insert(s.end(), core);
+    return s;
+  };
+  check_like(U, U, op, "U", with({M, full_matrices ? M : K}));
+  check_like(S, U, op, "S", with({K}));
+  check_like(Vh, U, op, "Vh", with({full_matrices ? N : K, N}));
+  return {M, N, K};
+}
+
+}  // namespace svdjac

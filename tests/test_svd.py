@@ -1,0 +1,117 @@
+"""Forward behaviour of torch_svdjac.svd: agreement with torch.linalg.svd, shapes, edge cases, errors."""
+import math
+
+import pytest
+import torch
+
+import torch_svdjac
+
+SHAPES = [(3, 3), (5, 3), (3, 5), (4, 7, 6), (2, 6, 9), (2, 3, 1, 4)]
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+@pytest.mark.parametrize("full_matrices", [False, True])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_matches_torch(gen, shape, full_matrices, dtype):
+    A = torch.randn(shape, generator=gen, dtype=torch.float64).to(dtype)
+    U, S, Vh = torch_svdjac.svd(A, full_matrices=full_matrices)
+    U2, S2, Vh2 = torch.linalg.svd(A, full_matrices=full_matrices)
+    assert U.shape == U2.shape and S.shape == S2.shape and Vh.shape == Vh2.shape
+    assert U.dtype == S.dtype == Vh.dtype == dtype
+    assert U.is_contiguous() and S.is_contiguous() and Vh.is_contiguous()
+    eps = torch.finfo(dtype).eps
+    K = min(shape[-2:])
+    torch.testing.assert_close(S, S2, atol=20 * eps * S2.max().item(), rtol=0)
+    recon = (U[..., :K] * S.unsqueeze(-2)) @ Vh[..., :K, :]
+    assert (recon - A).abs().max() < 50 * eps * A.abs().max()
+    eye_u = torch.eye(U.shape[-1], dtype=dtype)
+    eye_v = torch.eye(Vh.shape[-2], dtype=dtype)
+    assert (U.mT @ U - eye_u).abs().max() < 50 * eps
+    assert (Vh @ Vh.mT - eye_v).abs().max() < 50 * eps
+    assert bool((S[..., :-1] >= S[..., 1:]).all())
+
+
+def test_result_is_named_tuple(gen):
+    A = torch.randn(4, 3, generator=gen, dtype=torch.float64)
+    out = torch_svdjac.svd(A)
+    assert isinstance(out, torch_svdjac.SVDResult)
+    assert out.U is out[0] and out.S is out[1] and out.Vh is out[2]
+    torch.testing.assert_close(torch_svdjac.svdvals(A), torch.linalg.svdvals(A))
+
+
+@pytest.mark.parametrize("make", [lambda A: A.mT, lambda A: A[..., ::2, :], lambda A: A[:1].expand(3, -1, -1)])
+def test_non_contiguous_inputs(gen, make):
+    A = make(torch.randn(3, 6, 6, generator=gen, dtype=torch.float64))
+    assert not A.is_contiguous()
+    U, S, Vh = torch_svdjac.svd(A)
+    torch.testing.assert_close((U * S.unsqueeze(-2)) @ Vh, A)
+    torch.testing.assert_close(S, torch.linalg.svdvals(A))
+
+
+@pytest.mark.parametrize("shape", [(0, 3), (3, 0), (0, 0), (0, 3, 3), (2, 0, 4)])
+@pytest.mark.parametrize("full_matrices", [False, True])
+def test_empty(shape, full_matrices):
+    A = torch.zeros(shape, dtype=torch.float64, requires_grad=True)
+    U, S, Vh = torch_svdjac.svd(A, full_matrices=full_matrices)
+    U2, S2, Vh2 = torch.linalg.svd(A.detach(), full_matrices=full_matrices)
+    assert U.shape == U2.shape and S.shape == S2.shape and Vh.shape == Vh2.shape
+    (U.sum() + S.sum() + Vh.sum()).backward()
+    assert A.grad.shape == A.shape and bool((A.grad == 0).all())
+
+
+def test_zero_matrix_gradients_are_finite():
+    A = torch.zeros(3, 4, dtype=torch.float64, requires_grad=True)
+    U, S, Vh = torch_svdjac.svd(A, full_matrices=True)
+    (S.sum() + (U @ U.mT).sum() + (Vh.mT @ Vh).sum()).backward()
+    assert bool(torch.isfinite(A.grad).all())
+
+
+class TestBadInput:
+    def test_integer_dtype(self):
+        with pytest.raises(TypeError, match=r"argument 'A' must be float32 or float64, got torch.int64"):
+            torch_svdjac.svd(torch.ones(3, 3, dtype=torch.int64))
+
+    def test_bool_and_half(self):
+        for dt in (torch.bool, torch.float16, torch.bfloat16):
+            with pytest.raises(TypeError, match="argument 'A'"):
+                torch_svdjac.svd(torch.ones(3, 3, dtype=dt))
+
+    def test_complex(self):
+        with pytest.raises(NotImplementedError, match="complex"):
+            torch_svdjac.svd(torch.ones(3, 3, dtype=torch.complex128))
+
+    @pytest.mark.parametrize("shape", [(), (3,)])
+    def test_too_few_dims(self, shape):
+        with pytest.raises(ValueError, match=r"argument 'A' must have at least 2 dimensions"):
+            torch_svdjac.svd(torch.ones(shape, dtype=torch.float64))
+
+    def test_not_a_tensor(self):
+        with pytest.raises(TypeError, match="must be a torch.Tensor"):
+            torch_svdjac.svd([[1.0, 0.0], [0.0, 1.0]])
+
+    @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+    def test_non_finite_names_batch_index(self, bad):
+        A = torch.ones(2, 3, 4, 4, dtype=torch.float64)
+        A[1, 2, 0, 3] = bad
+        with pytest.raises(ValueError, match=r"argument 'A' contains non-finite.*batch index \(1, 2\)"):
+            torch_svdjac.svd(A)
+
+    def test_non_finite_single_matrix(self):
+        A = torch.eye(3)
+        A[0, 0] = math.nan
+        with pytest.raises(ValueError, match="non-finite"):
+            torch_svdjac.svd(A)
+
+    @pytest.mark.parametrize("tol", [-1.0, math.nan, math.inf])
+    def test_bad_tolerance(self, tol):
+        with pytest.raises(ValueError, match="degenerate_tol"):
+            torch_svdjac.svd(torch.eye(3), degenerate_tol=tol)
+
+
+def test_other_devices_use_reference():
+    """Non-CPU tensors take reference.py (shapes checked on the data-free meta device)."""
+    A = torch.empty(2, 5, 3, device="meta", dtype=torch.float64, requires_grad=True)
+    U, S, Vh = torch_svdjac.svd(A, full_matrices=True)
+    assert U.device.type == "meta" and U.shape == (2, 5, 5) and S.shape == (2, 3) and Vh.shape == (2, 3, 3)
+    (gA,) = torch.autograd.grad((U.sum() + S.sum() + Vh.sum()), A)
+    assert gA.shape == A.shape and gA.device.type == "meta"

@@ -1,0 +1,102 @@
+"""Typed wrappers of the ``torch.ops.svdjac`` operators, their fake kernels and vmap rules.
+
+The operators themselves are C++ CPU kernels (``csrc/``); importing ``torch_svdjac._C``
+registers them. Fake kernels let ``torch.compile`` and ``opcheck`` trace them; vmap rules
+let ``torch.func`` transforms call them on batched tensors.
+"""
+from __future__ import annotations
+
+from typing import Optional, Tuple
+
+import torch
+from torch import Tensor
+
+from . import _C  # noqa: F401  (loads the operator library)
+
+_ops = torch.ops.svdjac
+
+
+def svd(A: Tensor, full_matrices: bool) -> Tuple[Tensor, Tensor, Tensor]:
+    """``(U, S, Vh)`` of ``A (..., M, N)`` via LAPACK, parallel over the batch."""
+    return _ops.svd.default(A, full_matrices)
+
+
+def svd_backward(
+    gU: Optional[Tensor],
+    gS: Optional[Tensor],
+    gVh: Optional[Tensor],
+    U: Tensor,
+    S: Tensor,
+    Vh: Tensor,
+    full_matrices: bool,
+    tol: Optional[float],
+) -> Tensor:
+    """The VJP gA of DESIGN.md D5/D6 for cotangents (gU, gS, gVh); ``None`` means zero."""
+    return _ops.svd_backward.default(gU, gS, gVh, U, S, Vh, full_matrices, tol)
+
+
+def svd_jvp(
+    dA: Tensor, U: Tensor, S: Tensor, Vh: Tensor, full_matrices: bool, tol: Optional[float]
+) -> Tuple[Tensor, Tensor, Tensor]:
+    """The JVP (dU, dS, dVh) of DESIGN.md D4/D6 for the tangent dA."""
+    return _ops.svd_jvp.default(dA, U, S, Vh, full_matrices, tol)
+
+
+# ----------------------------------------------------------------------------- fake kernels
+def _factor_shapes(A_shape, full_matrices):
+    *batch, M, N = A_shape
+    K = min(M, N)
+    return (
+        (*batch, M, M if full_matrices else K),
+        (*batch, K),
+        (*batch, N if full_matrices else K, N),
+    )
+
+
+@torch.library.register_fake("svdjac::svd")
+def _svd_fake(A, full_matrices):
+    torch._check(A.dim() >= 2, lambda: "svd(): argument 'A' must have at least 2 dimensions")
+    u, s, vh = _factor_shapes(A.shape, full_matrices)
+    return A.new_empty(u), A.new_empty(s), A.new_empty(vh)
+
+
+@torch.library.register_fake("svdjac::svd_backward")
+def _svd_backward_fake(gU, gS, gVh, U, S, Vh, full_matrices, tol):
+    return U.new_empty((*U.shape[:-1], Vh.shape[-1]))
+
+
+@torch.library.register_fake("svdjac::svd_jvp")
+def _svd_jvp_fake(dA, U, S, Vh, full_matrices, tol):
+    return U.new_empty(U.shape), S.new_empty(S.shape), Vh.new_empty(Vh.shape)
+
+
+# ----------------------------------------------------------------------------- vmap rules
+def _to_front(x: Optional[Tensor], bdim: Optional[int], size: int) -> Optional[Tensor]:
+    """Moves the vmapped dim to the front, materialising it for unbatched arguments.
+
+    The operators batch over all leading dims, so a vmapped call is one call on a
+    tensor with one more leading dim.
+    """
+    if x is None:
+        return None
+    if bdim is None:
+        return x.unsqueeze(0).expand(size, *x.shape).contiguous()
+    return x.movedim(bdim, 0)
+
+
+@torch.library.register_vmap("svdjac::svd")
+def _svd_vmap(info, in_dims, A, full_matrices):
+    out = svd(_to_front(A, in_dims[0], info.batch_size), full_matrices)
+    return out, (0, 0, 0)
+
+
+@torch.library.register_vmap("svdjac::svd_backward")
+def _svd_backward_vmap(info, in_dims, gU, gS, gVh, U, S, Vh, full_matrices, tol):
+    args = [_to_front(x, d, info.batch_size) for x, d in zip((gU, gS, gVh, U, S, Vh), in_dims)]
+    return svd_backward(*args, full_matrices, tol), 0
+
+
+@torch.library.register_vmap("svdjac::svd_jvp")
+def _svd_jvp_vmap(info, in_dims, dA, U, S, Vh, full_matrices, tol):
+    args = [_to_front(x, d, info.batch_size) for x, d in zip((dA, U, S, Vh), in_dims)]
+    return svd_jvp(*args, full_matrices, tol), (0, 0, 0)

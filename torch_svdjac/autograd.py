@@ -1,0 +1,110 @@
+"""The SVD as a ``torch.autograd.Function``: forward, setup_context, backward, jvp, vmap.
+
+CPU tensors run the C++ kernels of ``_ops``; other devices, and any call whose result
+must itself be differentiated (double backward, ``torch.func`` transforms stacked on
+each other), run the plain-torch formulas of ``reference``.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+from torch import Tensor
+
+from . import _ops, reference
+
+
+def _is_wrapped(t: Tensor) -> bool:
+    return torch._C._functorch.is_functorch_wrapped_tensor(t)
+
+
+def _use_kernels(*tensors: Optional[Tensor]) -> bool:
+    """True when the C++ kernels may serve: plain CPU tensors whose result is not
+    differentiated again. ``torch.is_grad_enabled()`` inside backward means
+    create_graph=True, and functorch-wrapped tensors mean a transform may
+    differentiate the result: both take the differentiable reference path."""
+    ts = [t for t in tensors if t is not None]
+    if any(t.device.type != "cpu" or _is_wrapped(t) for t in ts):
+        return False
+    return not (torch.is_grad_enabled() and any(t.requires_grad for t in ts))
+
+
+def _forward(A: Tensor, full_matrices: bool):
+    if A.device.type == "cpu":
+        return _ops.svd(A, full_matrices)
+    # The meta device has no data to check, and a compiled graph must not sync.
+    checkable = A.device.type != "meta" and not torch.compiler.is_compiling()
+    if checkable and not bool(torch.isfinite(A).all()):
+        raise ValueError("svd(): argument 'A' contains non-finite values (NaN or Inf)")
+    return reference.svd(A, full_matrices)
+
+
+def _backward(gU, gS, gVh, U, S, Vh, full_matrices, tol):
+    if _use_kernels(gU, gS, gVh, U, S, Vh):
+        return _ops.svd_backward(gU, gS, gVh, U, S, Vh, full_matrices, tol)
+    return reference.svd_backward(gU, gS, gVh, U, S, Vh, full_matrices, tol)
+
+
+class SVDFunction(torch.autograd.Function):
+    """``(U, S, Vh) = svd(A)`` with the degeneracy-safe derivatives of DESIGN.md D2–D6.
+
+    Arguments of ``apply``: ``A (..., M, N)``, ``full_matrices: bool``,
+    ``tol: float | None`` (absolute degeneracy tolerance; None = D8's default).
+    """
+
+    @staticmethod
+    def forward(A: Tensor, full_matrices: bool, tol: Optional[float]):
+        return _forward(A, full_matrices)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        _, full_matrices, tol = inputs
+        ctx.full_matrices, ctx.tol = full_matrices, tol
+        ctx.set_materialize_grads(False)  # unused outputs arrive as None: no zero work
+        ctx.save_for_backward(*output)
+        ctx.save_for_forward(*output)
+
+    @staticmethod
+    def backward(ctx, gU, gS, gVh):
+        U, S, Vh = ctx.saved_tensors
+        return _backward(gU, gS, gVh, U, S, Vh, ctx.full_matrices, ctx.tol), None, None
+
+    @staticmethod
+    def jvp(ctx, dA, _full_matrices, _tol):
+        U, S, Vh = ctx.saved_tensors
+        if _use_kernels(dA, U, S, Vh):
+            return _ops.svd_jvp(dA, U, S, Vh, ctx.full_matrices, ctx.tol)
+        return reference.svd_jvp(dA, U, S, Vh, ctx.full_matrices, ctx.tol)
+
+    @staticmethod
+    def vmap(info, in_dims, A, full_matrices, tol):
+        # The kernels batch over every leading dim: vmap is one call with one more.
+        A = A.movedim(in_dims[0], 0)
+        return SVDFunction.apply(A, full_matrices, tol), (0, 0, 0)
+
+
+class SVDFunctionCompiled(torch.autograd.Function):
+    """Backward-only twin of :class:`SVDFunction`, used under ``torch.compile``.
+
+    Dynamo does not trace a Function that defines ``jvp``; the same forward and
+    backward without it compile with ``fullgraph=True``.
+    """
+
+    @staticmethod
+    def forward(A: Tensor, full_matrices: bool, tol: Optional[float]):
+        return _forward(A, full_matrices)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        _, full_matrices, tol = inputs
+        ctx.full_matrices, ctx.tol = full_matrices, tol
+        ctx.save_for_backward(*output)
+
+    @staticmethod
+    def backward(ctx, gU, gS, gVh):
+        U, S, Vh = ctx.saved_tensors
+        if U.device.type == "cpu" and not torch.is_grad_enabled():
+            gA = _ops.svd_backward(gU, gS, gVh, U, S, Vh, ctx.full_matrices, ctx.tol)
+        else:
+            gA = reference.svd_backward(gU, gS, gVh, U, S, Vh, ctx.full_matrices, ctx.tol)
+        return gA, None, None

@@ -1,0 +1,111 @@
+"""Public linear-algebra entry points: argument validation and dispatch."""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Optional
+
+import torch
+from torch import Tensor
+
+from .autograd import SVDFunction, SVDFunctionCompiled
+
+__all__ = ["SVDResult", "svd", "svdvals"]
+
+
+class SVDResult(NamedTuple):
+    """``(U, S, Vh)`` with ``A = U @ diag(S) @ Vh``, as returned by ``torch.linalg.svd``."""
+
+    U: Tensor
+    S: Tensor
+    Vh: Tensor
+
+
+def _check_matrix(A, name: str, op: str) -> None:
+    if not isinstance(A, Tensor):
+        raise TypeError(f"{op}(): argument '{name}' must be a torch.Tensor, got {type(A).__name__}")
+    if A.is_complex():
+        raise NotImplementedError(
+            f"{op}(): argument '{name}' has complex dtype {A.dtype}; complex inputs are not supported yet"
+        )
+    if A.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"{op}(): argument '{name}' must be float32 or float64, got {A.dtype}")
+    if A.dim() < 2:
+        raise ValueError(
+            f"{op}(): argument '{name}' must have at least 2 dimensions (..., M, N), got shape {tuple(A.shape)}"
+        )
+
+
+def _check_tol(degenerate_tol, op: str) -> Optional[float]:
+    if degenerate_tol is None:
+        return None
+    if isinstance(degenerate_tol, Tensor):
+        raise TypeError(f"{op}(): argument 'degenerate_tol' must be a Python float or None, not a Tensor")
+    tol = float(degenerate_tol)
+    if not (math.isfinite(tol) and tol >= 0.0):
+        raise ValueError(f"{op}(): argument 'degenerate_tol' must be a finite number >= 0, got {degenerate_tol!r}")
+    return tol
+
+
+def svd(A: Tensor, full_matrices: bool = False, *, degenerate_tol: Optional[float] = None) -> SVDResult:
+    r"""Singular value decomposition with derivatives that stay finite at repeated or zero
+    singular values.
+
+    A drop-in for :func:`torch.linalg.svd` (real inputs): ``A = U @ diag(S) @ Vh`` with ``S``
+    sorted descending. Unlike torch, whose gradients are inf/NaN when two singular values
+    coincide, the derivatives here are the minimum-norm solution of the paper's 2×2 systems
+    (Papadopoulo & Lourakis 2000, Eq. 8; DESIGN.md D2–D6):
+
+    * exact whenever the singular values are distinct (to first and second order);
+    * at repeated singular values, exact for every loss invariant to rotations inside each
+      repeated cluster — functions of ``S``, subspace projectors such as ``U[:, :2] @ U[:, :2].T``,
+      null vectors up to sign, and ``R = U W Vh`` from an essential matrix; and at zero
+      singular values, likewise for losses invariant to the sign split between ``u_k`` and ``v_k``;
+    * finite but *not* exact for losses that depend on how a repeated cluster is split
+      (e.g. on ``U[:, 0]`` alone when ``s_0 = s_1``): no derivative exists there.
+
+    Args:
+        A: ``(*, M, N)`` float32 or float64 tensor, any device (CPU runs the C++ kernels).
+        full_matrices: if True, ``U`` is ``(*, M, M)`` and ``Vh`` is ``(*, N, N)``; the extra
+            columns get the minimum-norm derivative of DESIGN.md D6 (torch ignores them).
+        degenerate_tol: absolute tolerance below which a gap ``|s_k - s_l|``, a sum
+            ``s_k + s_l`` or a singular value counts as zero. Default (None):
+            ``8 · K · eps(dtype) · s_max`` per matrix (DESIGN.md D8).
+
+    Returns:
+        :class:`SVDResult` ``(U, S, Vh)``: ``U (*, M, K)``, ``S (*, K)``, ``Vh (*, K, N)``
+        with ``K = min(M, N)`` (or the full shapes above); contiguous.
+
+    Raises:
+        TypeError: ``A`` is not a float32/float64 tensor.
+        NotImplementedError: ``A`` is complex.
+        ValueError: ``A`` has fewer than 2 dims or non-finite entries (the message names the
+            batch index), or ``degenerate_tol`` is negative or not finite.
+
+    Example:
+        >>> import torch, torch_svdjac
+        >>> A = torch.diag(torch.tensor([2.0, 2.0, 0.0], dtype=torch.float64))
+        >>> A.requires_grad_()  # doctest: +ELLIPSIS
+        tensor(...)
+        >>> U, S, Vh = torch_svdjac.svd(A)
+        >>> (U[:, :2] @ U[:, :2].T).sum().backward()  # a gauge-invariant loss
+        >>> bool(torch.isfinite(A.grad).all())
+        True
+    """
+    _check_matrix(A, "A", "svd")
+    tol = _check_tol(degenerate_tol, "svd")
+    fn = SVDFunctionCompiled if torch.compiler.is_compiling() else SVDFunction
+    U, S, Vh = fn.apply(A, bool(full_matrices), tol)
+    return SVDResult(U, S, Vh)
+
+
+def svdvals(A: Tensor, *, degenerate_tol: Optional[float] = None) -> Tensor:
+    r"""Singular values ``(*, K)`` of ``A (*, M, N)``, sorted descending, differentiable
+    everywhere (``dS_k = u_kᵀ dA v_k``, paper Eq. 7). See :func:`svd` for the arguments.
+
+    Example:
+        >>> import torch, torch_svdjac
+        >>> torch_svdjac.svdvals(torch.eye(2, dtype=torch.float64))
+        tensor([1., 1.], dtype=torch.float64)
+    """
+    _check_matrix(A, "A", "svdvals")
+    return svd(A, degenerate_tol=degenerate_tol).S

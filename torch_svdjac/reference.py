@@ -1,0 +1,141 @@
+"""The SVD derivative formulas of DESIGN.md §3 in plain torch operations.
+
+This module is the twin of the C++ kernels in ``csrc/``: same equations, same names,
+same tolerance. It runs on any device, is itself differentiable (so it serves double
+backward), and is the oracle the tests compare the kernels with.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple, Optional, Tuple
+
+import torch
+from torch import Tensor
+
+#: D8: the default degeneracy tolerance is DEFAULT_TOL_FACTOR * K * eps(dtype) * s_max.
+DEFAULT_TOL_FACTOR = 8.0
+
+
+class Coupling(NamedTuple):
+    E: Tensor  # (..., K, K): 1/(s_l - s_k), 0 where |s_l - s_k| <= tau and on the diagonal
+    F: Tensor  # (..., K, K): 1/(s_l + s_k), 0 where s_l + s_k <= tau and on the diagonal
+    Sinv: Tensor  # (..., K): 1/s_k, 0 where s_k <= tau
+
+
+def default_tol(S: Tensor) -> Tensor:
+    """tau (..., 1) of DESIGN.md D8 for singular values S (..., K) sorted descending."""
+    K = S.shape[-1]
+    if K == 0:
+        return S.new_zeros((*S.shape[:-1], 1))
+    return S[..., :1].detach() * (DEFAULT_TOL_FACTOR * K * torch.finfo(S.dtype).eps)
+
+
+def coupling(S: Tensor, tol: Optional[float] = None) -> Coupling:
+    """The coupling matrices E, F and the pseudo-inverse S+ of DESIGN.md D2/D3/D8."""
+    K = S.shape[-1]
+    if tol is None:
+        tau = default_tol(S)
+    else:
+        tau = torch.full((*S.shape[:-1], 1), float(tol), dtype=S.dtype, device=S.device)
+    sk, sl = S.unsqueeze(-1), S.unsqueeze(-2)
+    diff, total = sl - sk, sl + sk
+    offdiag = ~torch.eye(K, dtype=torch.bool, device=S.device)
+    tau2 = tau.unsqueeze(-1)
+
+    def safe_reciprocal(x: Tensor, keep: Tensor) -> Tensor:
+        # where() on a reciprocal of 0 would leak NaN into second derivatives.
+        return torch.where(keep, 1.0 / torch.where(keep, x, torch.ones_like(x)), torch.zeros_like(x))
+
+    E = safe_reciprocal(diff, (diff.abs() > tau2) & offdiag)
+    F = safe_reciprocal(total, (total > tau2) & offdiag)
+    Sinv = safe_reciprocal(S, S > tau)
+    return Coupling(E, F, Sinv)
+
+
+def svd(A: Tensor, full_matrices: bool = False) -> Tuple[Tensor, Tensor, Tensor]:
+    """Forward SVD with torch.linalg.svd, outputs made contiguous like the C++ op."""
+    U, S, Vh = torch.linalg.svd(A, full_matrices=full_matrices)
+    return U.contiguous(), S.contiguous(), Vh.contiguous()
+
+
+def svd_backward(
+    gU: Optional[Tensor],
+    gS: Optional[Tensor],
+    gVh: Optional[Tensor],
+    U: Tensor,
+    S: Tensor,
+    Vh: Tensor,
+    full_matrices: bool,
+    tol: Optional[float] = None,
+) -> Tensor:
+    """VJP of the SVD (DESIGN.md D5, D6). ``None`` cotangents are zero."""
+    M, N, K = U.shape[-2], Vh.shape[-1], S.shape[-1]
+    Uk, Vk = U[..., :K], Vh[..., :K, :].mT
+    batch = U.shape[:-2]
+    if K == 0 or (gU is None and gS is None and gVh is None):
+        return U.new_zeros((*batch, M, N))
+    c = coupling(S, tol)
+    sinv_cols = c.Sinv.unsqueeze(-2)
+
+    # gP = diag(gS) + 1/2 (J_U - J_U^T) o (E + F) + 1/2 (J_V - J_V^T) o (E - F)
+    gP = torch.diag_embed(gS) if gS is not None else U.new_zeros((*batch, K, K))
+    left = right = None
+    if gU is not None:
+        gUk = gU[..., :K]
+        JU = Uk.mT @ gUk
+        gP = gP + 0.5 * (JU - JU.mT) * (c.E + c.F)
+        if M > K:
+            t = gUk - Uk @ JU  # (I - U U^T) gU   (D3)
+            if gU.shape[-1] > K:  # minus U_perp gU_perp^T U   (D6)
+                t = t - U[..., K:] @ (gU[..., K:].mT @ Uk)
+            left = t * sinv_cols
+    if gVh is not None:
+        gVk = gVh[..., :K, :].mT
+        JV = Vk.mT @ gVk
+        gP = gP + 0.5 * (JV - JV.mT) * (c.E - c.F)
+        if N > K:
+            t = gVk - Vk @ JV  # (I - V V^T) gV   (D3)
+            if gVh.shape[-2] > K:  # minus V_perp gV_perp^T V   (D6)
+                t = t - Vh[..., K:, :].mT @ (gVh[..., K:, :] @ Vk)
+            right = t * sinv_cols
+    # gA = U gP V^T + left V^T + U right^T
+    head = Uk @ gP if left is None else Uk @ gP + left
+    gA = head @ Vk.mT
+    if right is not None:
+        gA = gA + Uk @ right.mT
+    return gA
+
+
+def svd_jvp(
+    dA: Tensor,
+    U: Tensor,
+    S: Tensor,
+    Vh: Tensor,
+    full_matrices: bool,
+    tol: Optional[float] = None,
+) -> Tuple[Tensor, Tensor, Tensor]:
+    """JVP of the SVD (DESIGN.md D4 = D1 + D2 + D3, and D6)."""
+    M, N, K = U.shape[-2], Vh.shape[-1], S.shape[-1]
+    if K == 0:
+        return torch.zeros_like(U), torch.zeros_like(S), torch.zeros_like(Vh)
+    Uk, Vk = U[..., :K], Vh[..., :K, :].mT
+    c = coupling(S, tol)
+    sinv_cols = c.Sinv.unsqueeze(-2)
+
+    dAV = dA @ Vk
+    dAtU = dA.mT @ Uk
+    P = Uk.mT @ dAV  # P = U^T dA V
+    dS = P.diagonal(dim1=-2, dim2=-1)  # D1
+    sym, skew = (P + P.mT) * c.E, (P - P.mT) * c.F  # D2: x + y and x - y
+    dU = Uk @ (0.5 * (sym + skew))
+    dV = Vk @ (0.5 * (sym - skew))
+    if M > K:  # D3
+        dU = dU + (dAV - Uk @ P) * sinv_cols
+    if N > K:
+        dV = dV + (dAtU - Vk @ P.mT) * sinv_cols
+    if full_matrices and M > K:  # D6: dU_perp = -U S+ V^T dA^T U_perp
+        Up = U[..., K:]
+        dU = torch.cat([dU, -Uk @ ((Up.mT @ dAV).mT * c.Sinv.unsqueeze(-1))], dim=-1)
+    if full_matrices and N > K:  # D6: dV_perp = -V S+ U^T dA V_perp
+        Vp = Vh[..., K:, :].mT
+        dV = torch.cat([dV, -Vk @ ((Vp.mT @ dAtU).mT * c.Sinv.unsqueeze(-1))], dim=-1)
+    return dU, dS, dV.mT
