@@ -62,13 +62,14 @@ def essential_losses():
     }
 
 
-def aligned_central_difference(fn, svd, A, dA, h=1e-6):
+def aligned_central_difference(fn, svd, A, dA, h=1e-6, ref=None):
     """(f(A + h dA) - f(A - h dA)) / 2h with each perturbed SVD aligned to A's (DESIGN.md D9).
 
-    ``svd`` returns (U, S, Vh); ``fn`` maps them to a tensor. The reference SVD is
-    det-fixed first so that ``fn`` is evaluated on one branch throughout.
+    ``svd`` returns (U, S, Vh); ``fn`` maps them to a tensor. The reference SVD (``ref``, or
+    ``svd(A)``) is det-fixed first so that ``fn`` is evaluated on one branch throughout:
+    U W Vᵀ and U Wᵀ Vᵀ are both rotations, and a reflection inside the repeated pair swaps them.
     """
-    U0, S0, Vh0 = svd(A)
+    U0, S0, Vh0 = svd(A) if ref is None else ref
     U0f, V0f = det_fixed(U0, Vh0) if A.shape == (3, 3) else (U0, Vh0.mT)
     Vh0f = V0f.mT
     out = []

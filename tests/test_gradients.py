@@ -1,0 +1,160 @@
+"""Reverse-mode derivatives: agreement with torch on generic inputs, gradcheck and
+gradgradcheck on generic, rank-deficient and repeated-σ inputs."""
+import pytest
+import torch
+from torch.autograd import gradcheck, gradgradcheck
+
+import torch_svdjac
+from helpers import with_spectrum
+
+SHAPES = [(3, 3), (5, 3), (3, 5), (4, 7, 6), (2, 6, 9)]
+
+
+def invariant_loss(U, S, Vh, weights):
+    """A gauge-invariant scalar touching every output of a thin SVD."""
+    K = S.shape[-1]
+    Uk, Vk = U[..., :K], Vh[..., :K, :].mT
+    wA, wU, wV, wS = weights
+    low_rank = (Uk * S.sqrt().unsqueeze(-2)) @ Vk.mT  # U sqrt(S) Vᵀ
+    top = (Uk[..., :1] @ Uk[..., :1].mT).sum() + (Vk[..., :1] @ Vk[..., :1].mT).sum()
+    return (
+        (low_rank * wA).sum()
+        + ((Uk * S.unsqueeze(-2)) @ Uk.mT * wU).sum()
+        + ((Vk * S.unsqueeze(-2) ** 2) @ Vk.mT * wV).sum()
+        + (S.pow(3) * wS).sum()
+        + top.sum()
+    )
+
+
+def loss_weights(gen, A):
+    *batch, M, N = A.shape
+    K = min(M, N)
+    shapes = [(*batch, M, N), (*batch, M, M), (*batch, N, N), (*batch, K)]
+    return [torch.randn(s, generator=gen, dtype=A.dtype) for s in shapes]
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_gradients_match_torch(gen, shape):
+    A = torch.randn(shape, generator=gen, dtype=torch.float64, requires_grad=True)
+    w = loss_weights(gen, A)
+    (ours,) = torch.autograd.grad(invariant_loss(*torch_svdjac.svd(A), w), A)
+    (theirs,) = torch.autograd.grad(invariant_loss(*torch.linalg.svd(A, full_matrices=False), w), A)
+    torch.testing.assert_close(ours, theirs, atol=1e-10, rtol=0)
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_full_matrices_gradients(gen, shape):
+    """Extra columns enter only through U⊥U⊥ᵀ and V⊥V⊥ᵀ; torch sees the same loss as I - UUᵀ."""
+    A = torch.randn(shape, generator=gen, dtype=torch.float64, requires_grad=True)
+    *batch, M, N = shape
+    K = min(M, N)
+    w = loss_weights(gen, A)
+    wP, wQ = torch.randn(M, M, generator=gen, dtype=A.dtype), torch.randn(N, N, generator=gen, dtype=A.dtype)
+
+    U, S, Vh = torch_svdjac.svd(A, full_matrices=True)
+    Up, Vp = U[..., K:], Vh[..., K:, :].mT
+    ours = invariant_loss(U[..., :K], S, Vh[..., :K, :], w) + ((Up @ Up.mT) * wP).sum() + ((Vp @ Vp.mT) * wQ).sum()
+    (g_ours,) = torch.autograd.grad(ours, A)
+
+    U2, S2, Vh2 = torch.linalg.svd(A, full_matrices=False)
+    theirs = (
+        invariant_loss(U2, S2, Vh2, w)
+        + ((torch.eye(M, dtype=A.dtype) - U2 @ U2.mT) * wP).sum()
+        + ((torch.eye(N, dtype=A.dtype) - Vh2.mT @ Vh2) * wQ).sum()
+    )
+    (g_theirs,) = torch.autograd.grad(theirs, A)
+    torch.testing.assert_close(g_ours, g_theirs, atol=1e-10, rtol=0)
+
+
+def test_unused_outputs(gen):
+    """Cotangents of unused outputs arrive as None; the result equals explicit zeros."""
+    A = torch.randn(5, 4, generator=gen, dtype=torch.float64, requires_grad=True)
+    (g_s,) = torch.autograd.grad(torch_svdjac.svd(A).S.sum(), A)
+    U, S, Vh = torch.linalg.svd(A, full_matrices=False)
+    torch.testing.assert_close(g_s, U @ Vh)
+    (g_u,) = torch.autograd.grad((torch_svdjac.svd(A).U[:, :1] ** 2).sum(), A)
+    (g_u2,) = torch.autograd.grad((torch.linalg.svd(A, full_matrices=False).U[:, :1] ** 2).sum(), A)
+    torch.testing.assert_close(g_u, g_u2)
+
+
+# --------------------------------------------------------------------------- gradcheck
+def projector_fn(r_left, r_right, full_matrices=False):
+    """A -> (U_r U_rᵀ, V_r V_rᵀ, Σ s²): gauge invariant when the leading r singular values are
+    separated from the rest (clusters inside the leading r are allowed). Individual s_k are
+    not differentiable at a repeated σ; their symmetric functions are."""
+
+    def fn(A):
+        U, S, Vh = torch_svdjac.svd(A, full_matrices=full_matrices)
+        Ur, Vr = U[..., :r_left], Vh[..., :r_right, :].mT
+        return Ur @ Ur.mT, Vr @ Vr.mT, S.pow(2).sum(-1) + S.pow(2).prod(-1)
+
+    return fn
+
+
+CASES = {
+    # name: (spectrum, shape, r_left, r_right)
+    "generic_square": (None, (4, 4), 2, 2),
+    "generic_tall": (None, (5, 3), 1, 2),
+    "generic_wide": (None, (3, 5), 2, 1),
+    "rank_deficient_square": ([3.0, 2.0, 0.0, 0.0], (4, 4), 2, 2),
+    "rank_deficient_tall": ([2.0, 1.0, 0.0], (5, 3), 2, 2),
+    "rank_deficient_wide": ([2.0, 0.5, 0.0], (3, 6), 2, 2),
+    "repeated_pair": ([2.0, 2.0, 1.0], (3, 3), 2, 2),
+    "repeated_triple_tall": ([1.5, 1.5, 1.5, 0.5], (6, 4), 3, 3),
+    "repeated_and_zero": ([1.0, 1.0, 0.0], (3, 3), 2, 2),
+    "all_equal": ([1.0, 1.0, 1.0], (3, 3), 3, 3),
+}
+
+
+@pytest.mark.parametrize("name", CASES)
+@pytest.mark.parametrize("full_matrices", [False, True])
+def test_gradcheck(gen, name, full_matrices):
+    spectrum, (m, n), r_left, r_right = CASES[name]
+    A = torch.randn(m, n, generator=gen, dtype=torch.float64) if spectrum is None else with_spectrum(gen, spectrum, m, n)
+    A.requires_grad_()
+    assert gradcheck(projector_fn(r_left, r_right, full_matrices), (A,), check_forward_ad=True)
+
+
+def test_gradcheck_complement_projector(gen):
+    """u_3 u_3ᵀ + U⊥U⊥ᵀ under full_matrices=True for a tall matrix with s_3 = 0: neither term
+    alone is defined (u_3 is any unit vector of a 4-d null space), their sum is."""
+    A = with_spectrum(gen, [2.0, 1.0, 0.0], 6, 3).requires_grad_()
+
+    def fn(A):
+        U, _, Vh = torch_svdjac.svd(A, full_matrices=True)
+        return U[:, 2:] @ U[:, 2:].T
+
+    assert gradcheck(fn, (A,), check_forward_ad=True)
+
+
+def test_gradcheck_batched(gen):
+    A = torch.randn(2, 3, 4, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+    assert gradcheck(projector_fn(1, 2), (A,), check_forward_ad=True)
+
+
+@pytest.mark.parametrize("shape", [(3, 3), (5, 3), (3, 5), (2, 4, 4)])
+@pytest.mark.parametrize("full_matrices", [False, True])
+def test_gradgradcheck(gen, shape, full_matrices):
+    A = torch.randn(shape, generator=gen, dtype=torch.float64, requires_grad=True)
+    K = min(shape[-2:])
+
+    def fn(A):
+        U, S, Vh = torch_svdjac.svd(A, full_matrices=full_matrices)
+        Uk, Vk = U[..., :K], Vh[..., :K, :].mT
+        return (Uk * S.sqrt().unsqueeze(-2)) @ Vk.mT, Uk[..., :1] @ Uk[..., :1].mT, U[..., K:] @ U[..., K:].mT
+
+    assert gradgradcheck(fn, (A,))
+
+
+def test_double_backward_matches_torch(gen):
+    A = torch.randn(4, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+    v = torch.randn(4, 3, generator=gen, dtype=torch.float64)
+
+    def hvp(svd):
+        U, S, Vh = svd(A)
+        loss = ((U * S.unsqueeze(-2) ** 1.5) @ Vh).pow(2).sum() + (U[:, :1] @ U[:, :1].T).sum()
+        (g,) = torch.autograd.grad(loss, A, create_graph=True)
+        (hv,) = torch.autograd.grad((g * v).sum(), A)
+        return hv
+
+    torch.testing.assert_close(hvp(torch_svdjac.svd), hvp(lambda A: torch.linalg.svd(A, full_matrices=False)))
