@@ -10,21 +10,33 @@ from typing import Optional
 
 import torch
 from torch import Tensor
+from torch._C._functorch import TransformType
+from torch._functorch.pyfunctorch import retrieve_all_functorch_interpreters
 
 from . import _ops, reference
 
 
-def _is_wrapped(t: Tensor) -> bool:
-    return torch._C._functorch.is_functorch_wrapped_tensor(t)
+def _transforms_allow_kernels() -> bool:
+    """Whether the active torch.func transforms leave the kernels' result undifferentiated.
+
+    The kernels have no derivative of their own. A vmap level is served by their vmap
+    rules and the innermost jvp level consumes the jvp rule's result as a tangent; any
+    grad level, or a jvp level outside another transform, would differentiate it again.
+    """
+    interpreters = retrieve_all_functorch_interpreters()  # outermost first
+    for i, interpreter in enumerate(interpreters):
+        key = interpreter.key()
+        if key == TransformType.Grad or (key == TransformType.Jvp and i != len(interpreters) - 1):
+            return False
+    return True
 
 
 def _use_kernels(*tensors: Optional[Tensor]) -> bool:
-    """True when the C++ kernels may serve: plain CPU tensors whose result is not
-    differentiated again. ``torch.is_grad_enabled()`` inside backward means
-    create_graph=True, and functorch-wrapped tensors mean a transform may
-    differentiate the result: both take the differentiable reference path."""
+    """True when the C++ kernels may serve: CPU tensors whose result is not differentiated
+    again. ``torch.is_grad_enabled()`` inside backward means create_graph=True; then, and
+    under transforms that differentiate the result, the reference path serves."""
     ts = [t for t in tensors if t is not None]
-    if any(t.device.type != "cpu" or _is_wrapped(t) for t in ts):
+    if any(t.device.type != "cpu" for t in ts) or not _transforms_allow_kernels():
         return False
     return not (torch.is_grad_enabled() and any(t.requires_grad for t in ts))
 

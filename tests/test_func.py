@@ -1,0 +1,98 @@
+"""torch.func transforms and torch.compile."""
+import pytest
+import torch
+
+import torch_svdjac
+
+
+def ours(A):
+    return tuple(torch_svdjac.svd(A))
+
+
+def theirs(A):
+    return tuple(torch.linalg.svd(A, full_matrices=False))
+
+
+def scalar(svd):
+    def fn(A):
+        U, S, Vh = svd(A)
+        return (S**3).sum() + (U[..., :1] @ U[..., :1].mT).sin().sum() + ((U * S.unsqueeze(-2)) @ Vh).pow(2).sum()
+
+    return fn
+
+
+@pytest.fixture
+def A(gen):
+    return torch.randn(4, 3, generator=gen, dtype=torch.float64)
+
+
+def test_vmap(gen):
+    A = torch.randn(5, 2, 4, 3, generator=gen, dtype=torch.float64)
+    for in_dims in (0, 1):
+        x = A.movedim(0, in_dims)
+        got = torch.func.vmap(ours, in_dims=in_dims)(x)
+        want = torch.func.vmap(theirs, in_dims=in_dims)(x)
+        for a, b in zip(got, want):
+            torch.testing.assert_close(a, b)
+
+
+def test_vmap_of_grad(gen):
+    A = torch.randn(6, 4, 3, generator=gen, dtype=torch.float64)
+    got = torch.func.vmap(torch.func.grad(scalar(ours)))(A)
+    want = torch.func.vmap(torch.func.grad(scalar(theirs)))(A)
+    torch.testing.assert_close(got, want)
+
+
+@pytest.mark.parametrize("transform", [torch.func.jacrev, torch.func.jacfwd])
+def test_jacobians(A, transform):
+    got = transform(ours)(A)
+    want = transform(theirs)(A)
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b, atol=1e-10, rtol=0)
+
+
+def test_hessian(A):
+    torch.testing.assert_close(torch.func.hessian(scalar(ours))(A), torch.func.hessian(scalar(theirs))(A))
+
+
+def test_jacrev_of_jacfwd(A):
+    f = lambda A: torch_svdjac.svd(A).S  # noqa: E731
+    g = lambda A: torch.linalg.svdvals(A)  # noqa: E731
+    torch.testing.assert_close(torch.func.jacrev(torch.func.jacfwd(f))(A), torch.func.jacrev(torch.func.jacfwd(g))(A))
+
+
+def test_nested_jvp(A, gen):
+    v, w = (torch.randn(A.shape, generator=gen, dtype=A.dtype) for _ in range(2))
+
+    def second(fn):
+        inner = lambda A: torch.func.jvp(lambda B: fn(B)[1], (A,), (v,))[1]  # noqa: E731
+        return torch.func.jvp(inner, (A,), (w,))[1]
+
+    torch.testing.assert_close(second(ours), second(theirs))
+
+
+def test_jacrev_no_grad_context_uses_kernels(A):
+    """jacrev under no_grad: vmap over the C++ backward (its vmap rule) gives the same answer."""
+    with torch.no_grad():
+        got = torch.func.jacrev(ours)(A)
+    for a, b in zip(got, torch.func.jacrev(theirs)(A)):
+        torch.testing.assert_close(a, b, atol=1e-10, rtol=0)
+
+
+@pytest.mark.parametrize("backend", ["aot_eager", "inductor"])
+def test_compile_fullgraph(A, backend):
+    """Forward and backward through svd compile without graph breaks and match eager."""
+    torch._dynamo.reset()
+
+    def train_loss(A):
+        U, S, Vh = torch_svdjac.svd(A)
+        return (S**2).sum() + (U[..., :1] @ U[..., :1].mT).sum()
+
+    compiled = torch.compile(train_loss, backend=backend, fullgraph=True)
+    x = A.clone().requires_grad_()
+    loss = compiled(x)
+    loss.backward()
+    y = A.clone().requires_grad_()
+    train_loss(y).backward()
+    torch.testing.assert_close(loss, train_loss(A))
+    torch.testing.assert_close(x.grad, y.grad)

@@ -1,0 +1,144 @@
+"""The C++ operators: opcheck, agreement with reference.py, dispatch, thread independence, checks."""
+import pytest
+import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+
+import torch_svdjac
+from torch_svdjac import reference
+from helpers import essential, with_spectrum
+
+ops = torch.ops.svdjac
+
+
+def sample_inputs(gen, dtype=torch.float64):
+    """(A, full_matrices) pairs: shapes, batches, and degenerate spectra."""
+    out = []
+    for shape in [(3, 3), (5, 3), (3, 5), (2, 4, 6), (2, 1, 6, 4), (0, 3, 3), (1, 1)]:
+        for full in (False, True):
+            out.append((torch.randn(shape, generator=gen, dtype=torch.float64).to(dtype), full))
+    out.append((torch.stack([essential(gen) for _ in range(3)]).to(dtype), False))
+    out.append((with_spectrum(gen, [2.0, 2.0, 0.0, 0.0], 6, 4).to(dtype), True))
+    return out
+
+
+def cotangents(gen, U, S, Vh):
+    return [torch.randn(t.shape, generator=gen, dtype=torch.float64).to(t.dtype) for t in (U, S, Vh)]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_opcheck(gen, dtype):
+    for A, full in sample_inputs(gen, dtype):
+        torch.library.opcheck(ops.svd.default, (A, full))
+        U, S, Vh = ops.svd(A, full)
+        gU, gS, gVh = cotangents(gen, U, S, Vh)
+        for tol in (None, 1e-3):
+            torch.library.opcheck(ops.svd_backward.default, (gU, gS, gVh, U, S, Vh, full, tol))
+            torch.library.opcheck(ops.svd_backward.default, (None, gS, None, U, S, Vh, full, tol))
+            torch.library.opcheck(ops.svd_jvp.default, (torch.randn_like(A), U, S, Vh, full, tol))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_kernels_match_reference(gen, dtype):
+    atol = 1e-12 if dtype == torch.float64 else 1e-4
+    for A, full in sample_inputs(gen, dtype):
+        U, S, Vh = ops.svd(A, full)
+        for a, b in zip((U, S, Vh), reference.svd(A, full)):
+            assert a.shape == b.shape
+        torch.testing.assert_close(S, reference.svd(A, full)[1])
+        gU, gS, gVh = cotangents(gen, U, S, Vh)
+        for mask in [(1, 1, 1), (1, 0, 0), (0, 1, 0), (0, 0, 1)]:
+            args = [g if m else None for g, m in zip((gU, gS, gVh), mask)]
+            torch.testing.assert_close(
+                ops.svd_backward(*args, U, S, Vh, full, None),
+                reference.svd_backward(*args, U, S, Vh, full, None),
+                atol=atol,
+                rtol=0,
+            )
+        dA = torch.randn_like(A)
+        for a, b in zip(ops.svd_jvp(dA, U, S, Vh, full, None), reference.svd_jvp(dA, U, S, Vh, full, None)):
+            torch.testing.assert_close(a, b, atol=atol, rtol=0)
+
+
+class _RecordOps(TorchDispatchMode):
+    def __init__(self):
+        super().__init__()
+        self.names = set()
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.names.add(str(func.overloadpacket))
+        return func(*args, **(kwargs or {}))
+
+
+def test_cpu_path_runs_the_kernels(gen):
+    """Forward, backward and jvp of a CPU tensor dispatch to svdjac::*, not to reference.py."""
+    A = torch.randn(4, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+    with _RecordOps() as rec:
+        U, S, Vh = torch_svdjac.svd(A)
+        (U.sum() + S.sum() + Vh.sum()).backward()
+        torch.func.jvp(lambda A: torch_svdjac.svd(A).S, (A.detach(),), (torch.ones_like(A),))
+    assert {"svdjac.svd", "svdjac.svd_backward", "svdjac.svd_jvp"} <= rec.names
+    assert "aten.linalg_svd" not in rec.names  # LAPACK runs inside the kernel, below dispatch
+
+
+def test_double_backward_runs_reference(gen):
+    A = torch.randn(4, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+    with _RecordOps() as rec:
+        (g,) = torch.autograd.grad(torch_svdjac.svd(A).S.pow(3).sum(), A, create_graph=True)
+    assert "svdjac.svd_backward" not in rec.names and g.requires_grad
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_bit_identical_across_thread_counts(gen, dtype):
+    batches = [
+        torch.randn(2000, 3, 3, generator=gen, dtype=torch.float64).to(dtype),
+        torch.randn(40, 12, 9, generator=gen, dtype=torch.float64).to(dtype),
+    ]
+    for A in batches:
+        results = []
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            U, S, Vh = ops.svd(A, True)
+            g = cotangents(torch.Generator().manual_seed(1), U, S, Vh)
+            dA = torch.randn(A.shape, generator=torch.Generator().manual_seed(2), dtype=torch.float64).to(dtype)
+            results.append([U, S, Vh, ops.svd_backward(*g, U, S, Vh, True, None), *ops.svd_jvp(dA, U, S, Vh, True, None)])
+        for a, b in zip(*results):
+            assert torch.equal(a, b)
+
+
+def test_independent_of_batch_position(gen):
+    A = torch.randn(300, 4, 4, generator=gen, dtype=torch.float64)
+    U, S, Vh = ops.svd(A, False)
+    g = cotangents(gen, U, S, Vh)
+    gA = ops.svd_backward(*g, U, S, Vh, False, None)
+    for i in (0, 137, 299):
+        Ui, Si, Vhi = ops.svd(A[i], False)
+        assert torch.equal(Ui, U[i]) and torch.equal(Si, S[i]) and torch.equal(Vhi, Vh[i])
+        assert torch.equal(ops.svd_backward(*(t[i] for t in g), Ui, Si, Vhi, False, None), gA[i])
+
+
+class TestOperatorChecks:
+    """Called directly, the operators validate their arguments instead of crashing."""
+
+    def test_svd(self):
+        with pytest.raises(TypeError, match="argument 'A' must be float32 or float64"):
+            ops.svd(torch.ones(3, 3, dtype=torch.int32), False)
+        with pytest.raises(ValueError, match="at least 2 dimensions"):
+            ops.svd(torch.ones(3), False)
+        with pytest.raises(RuntimeError, match="complex"):
+            ops.svd(torch.ones(2, 2, dtype=torch.complex64), False)
+
+    def test_backward_shapes(self, gen):
+        U, S, Vh = ops.svd(torch.randn(4, 3, generator=gen, dtype=torch.float64), False)
+        with pytest.raises(ValueError, match="argument 'gU' must have shape"):
+            ops.svd_backward(torch.zeros(3, 3, dtype=torch.float64), None, None, U, S, Vh, False, None)
+        with pytest.raises(TypeError, match="argument 'gS' must have dtype"):
+            ops.svd_backward(None, torch.zeros(3), None, U, S, Vh, False, None)
+        with pytest.raises(ValueError, match="argument 'U' must have shape"):
+            ops.svd_backward(None, None, None, U, S, Vh, True, None)
+
+    def test_jvp_shapes(self, gen):
+        U, S, Vh = ops.svd(torch.randn(4, 3, generator=gen, dtype=torch.float64), False)
+        with pytest.raises(ValueError, match="argument 'dA' must have shape"):
+            ops.svd_jvp(torch.zeros(3, 4, dtype=torch.float64), U, S, Vh, False, None)
+        with pytest.raises(ValueError, match="argument 'S' must have shape"):
+            ops.svd_jvp(torch.zeros(4, 3, dtype=torch.float64), U, S[:2], Vh, False, None)
