@@ -61,14 +61,15 @@ def test_jacrev_of_jacfwd(A):
     torch.testing.assert_close(torch.func.jacrev(torch.func.jacfwd(f))(A), torch.func.jacrev(torch.func.jacfwd(g))(A))
 
 
-def test_nested_jvp(A, gen):
+def test_forward_over_forward_is_refused(A, gen):
+    """PyTorch does not differentiate a Function's jvp rule again (the answer would be a silent
+    zero): refuse loudly, and point at the compositions that work."""
     v, w = (torch.randn(A.shape, generator=gen, dtype=A.dtype) for _ in range(2))
-
-    def second(fn):
-        inner = lambda A: torch.func.jvp(lambda B: fn(B)[1], (A,), (v,))[1]  # noqa: E731
-        return torch.func.jvp(inner, (A,), (w,))[1]
-
-    torch.testing.assert_close(second(ours), second(theirs))
+    inner = lambda A: torch.func.jvp(lambda B: ours(B)[1], (A,), (v,))[1]  # noqa: E731
+    with pytest.raises(NotImplementedError, match="forward-over-forward"):
+        torch.func.jvp(inner, (A,), (w,))
+    with pytest.raises(NotImplementedError, match="jacfwd"):
+        torch.func.jacfwd(torch.func.jacfwd(lambda A: ours(A)[1]))(A)
 
 
 def test_jacrev_no_grad_context_uses_kernels(A):

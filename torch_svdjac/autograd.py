@@ -31,6 +31,19 @@ def _transforms_allow_kernels() -> bool:
     return True
 
 
+def _refuse_forward_over_forward() -> None:
+    # An outer jvp level does not differentiate an autograd.Function's jvp rule (measured
+    # with torch 2.15: jvp-of-jvp and jacfwd(jacfwd(.)) come out as silent zeros).
+    jvps = sum(i.key() == TransformType.Jvp for i in retrieve_all_functorch_interpreters())
+    if jvps > 1:
+        raise NotImplementedError(
+            "svd(): forward-over-forward differentiation (torch.func.jvp of a jvp, "
+            "jacfwd(jacfwd(...))) is not supported: PyTorch does not differentiate an "
+            "autograd.Function's jvp rule again, so the result would be silently zero. "
+            "Use torch.func.hessian, jacfwd(jacrev(...)) or jacrev(jacfwd(...)) instead."
+        )
+
+
 def _use_kernels(*tensors: Optional[Tensor]) -> bool:
     """True when the C++ kernels may serve: CPU tensors whose result is not differentiated
     again. ``torch.is_grad_enabled()`` inside backward means create_graph=True; then, and
@@ -83,6 +96,7 @@ class SVDFunction(torch.autograd.Function):
 
     @staticmethod
     def jvp(ctx, dA, _full_matrices, _tol):
+        _refuse_forward_over_forward()
         U, S, Vh = ctx.saved_tensors
         if _use_kernels(dA, U, S, Vh):
             return _ops.svd_jvp(dA, U, S, Vh, ctx.full_matrices, ctx.tol)
