@@ -22,6 +22,13 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> svd_jvp(const at::Tensor& dA, con
                                                        bool full_matrices,
                                                        std::optional<double> tol);
 
+// The full Jacobian (DESIGN.md D7) of a thin SVD: dU (..., M, K, M, N),
+// dS (..., K, M, N), dVh (..., K, N, M, N).
+std::tuple<at::Tensor, at::Tensor, at::Tensor> svd_jacobian(const at::Tensor& U,
+                                                            const at::Tensor& S,
+                                                            const at::Tensor& Vh,
+                                                            std::optional<double> tol);
+
 // Checks U, S, Vh against each other; returns (M, N, K).
 std::tuple<int64_t, int64_t, int64_t> check_factors(const at::Tensor& U, const at::Tensor& S,
                                                     const at::Tensor& Vh, bool full_matrices,

@@ -21,10 +21,12 @@ TORCH_LIBRARY(svdjac, m) {
   m.def(
       "svd_jvp(Tensor dA, Tensor U, Tensor S, Tensor Vh, bool full_matrices, float? tol) "
       "-> (Tensor dU, Tensor dS, Tensor dVh)");
+  m.def("svd_jacobian(Tensor U, Tensor S, Tensor Vh, float? tol) -> (Tensor dU, Tensor dS, Tensor dVh)");
 }
 
 TORCH_LIBRARY_IMPL(svdjac, CPU, m) {
   m.impl("svd", &svdjac::svd);
   m.impl("svd_backward", &svdjac::svd_backward);
   m.impl("svd_jvp", &svdjac::svd_jvp);
+  m.impl("svd_jacobian", &svdjac::svd_jacobian);
 }

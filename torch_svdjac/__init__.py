@@ -3,7 +3,17 @@ values, after Papadopoulo & Lourakis, "Estimating the Jacobian of the Singular V
 Decomposition" (ECCV 2000)."""
 from . import reference
 from .autograd import SVDFunction
+from .jacobian import SVDJacobian, finite_difference_jacobian, svd_jacobian
 from .linalg import SVDResult, svd, svdvals
 
-__all__ = ["SVDFunction", "SVDResult", "reference", "svd", "svdvals"]
+__all__ = [
+    "SVDFunction",
+    "SVDJacobian",
+    "SVDResult",
+    "finite_difference_jacobian",
+    "reference",
+    "svd",
+    "svd_jacobian",
+    "svdvals",
+]
 __version__ = "0.1.0"

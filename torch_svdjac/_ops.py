@@ -42,6 +42,11 @@ def svd_jvp(
     return _ops.svd_jvp.default(dA, U, S, Vh, full_matrices, tol)
 
 
+def svd_jacobian(U: Tensor, S: Tensor, Vh: Tensor, tol: Optional[float]) -> Tuple[Tensor, Tensor, Tensor]:
+    """The full Jacobian (dU, dS, dVh) of DESIGN.md D7 for a thin SVD."""
+    return _ops.svd_jacobian.default(U, S, Vh, tol)
+
+
 # ----------------------------------------------------------------------------- fake kernels
 def _factor_shapes(A_shape, full_matrices):
     *batch, M, N = A_shape
@@ -68,6 +73,13 @@ def _svd_backward_fake(gU, gS, gVh, U, S, Vh, full_matrices, tol):
 @torch.library.register_fake("svdjac::svd_jvp")
 def _svd_jvp_fake(dA, U, S, Vh, full_matrices, tol):
     return U.new_empty(U.shape), S.new_empty(S.shape), Vh.new_empty(Vh.shape)
+
+
+@torch.library.register_fake("svdjac::svd_jacobian")
+def _svd_jacobian_fake(U, S, Vh, tol):
+    *batch, M, K = U.shape
+    N = Vh.shape[-1]
+    return U.new_empty((*batch, M, K, M, N)), U.new_empty((*batch, K, M, N)), U.new_empty((*batch, K, N, M, N))
 
 
 # ----------------------------------------------------------------------------- vmap rules
@@ -100,3 +112,9 @@ def _svd_backward_vmap(info, in_dims, gU, gS, gVh, U, S, Vh, full_matrices, tol)
 def _svd_jvp_vmap(info, in_dims, dA, U, S, Vh, full_matrices, tol):
     args = [_to_front(x, d, info.batch_size) for x, d in zip((dA, U, S, Vh), in_dims)]
     return svd_jvp(*args, full_matrices, tol), (0, 0, 0)
+
+
+@torch.library.register_vmap("svdjac::svd_jacobian")
+def _svd_jacobian_vmap(info, in_dims, U, S, Vh, tol):
+    args = [_to_front(x, d, info.batch_size) for x, d in zip((U, S, Vh), in_dims)]
+    return svd_jacobian(*args, tol), (0, 0, 0)

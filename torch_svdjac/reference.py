@@ -139,3 +139,34 @@ def svd_jvp(
         Vp = Vh[..., K:, :].mT
         dV = torch.cat([dV, -Vk @ ((Vp.mT @ dAtU).mT * c.Sinv.unsqueeze(-1))], dim=-1)
     return dU, dS, dV.mT
+
+
+def svd_jacobian(U: Tensor, S: Tensor, Vh: Tensor, tol: Optional[float] = None) -> Tuple[Tensor, Tensor, Tensor]:
+    """Full Jacobian of a thin SVD in O(N⁴) (DESIGN.md D7, paper Eqs. 7–9).
+
+    Returns dU (..., M, K, M, N), dS (..., K, M, N), dVh (..., K, N, M, N) with
+    dU[..., a, k, i, j] = ∂U[a, k]/∂A[i, j] (the layout of torch.func.jacrev).
+    """
+    M, N, K = U.shape[-2], Vh.shape[-1], S.shape[-1]
+    V = Vh.mT
+    c = coupling(S, tol)
+    cp = (c.E + c.F).mT.unsqueeze(-2)  # [k, ., m] = C+[m, k]
+    cm = (c.E - c.F).mT.unsqueeze(-2)
+    Ub, Vb = U.unsqueeze(-3), V.unsqueeze(-3)
+    T1 = (Ub * cp) @ U.mT.unsqueeze(-3)  # T1[k, a, i] = Σ_m U_am U_im C+_mk
+    T2 = (Ub * cm) @ V.mT.unsqueeze(-3)  # T2[k, a, j] = Σ_m U_am V_jm C-_mk
+    T3 = (Vb * cm) @ U.mT.unsqueeze(-3)  # T3[k, b, i] = Σ_m V_bm U_im C-_mk
+    T4 = (Vb * cp) @ V.mT.unsqueeze(-3)  # T4[k, b, j] = Σ_m V_bm V_jm C+_mk
+    X1, Y2 = 0.5 * T1, 0.5 * T4
+    sinv = c.Sinv[..., :, None, None]
+    if M > K:  # D3: + (I - U Uᵀ)_ai / s_k
+        X1 = X1 + (torch.eye(M, dtype=U.dtype, device=U.device) - U @ U.mT).unsqueeze(-3) * sinv
+    if N > K:  # D3: + (I - V Vᵀ)_bj / s_k
+        Y2 = Y2 + (torch.eye(N, dtype=U.dtype, device=U.device) - V @ V.mT).unsqueeze(-3) * sinv
+    Uik = U.mT[..., :, None, :, None]  # [k, ., i, .] = U_ik
+    Vjk = Vh[..., :, None, None, :]  # [k, ., ., j] = V_jk
+    # [k, r, i, j] = X[k, r, i] V_jk + U_ik Y[k, r, j]
+    dU = X1.unsqueeze(-1) * Vjk + Uik * (0.5 * T2).unsqueeze(-2)
+    dVh = (0.5 * T3).unsqueeze(-1) * Vjk + Uik * Y2.unsqueeze(-2)
+    dS = U.mT.unsqueeze(-1) * Vh.unsqueeze(-2)  # D1: U_ik V_jk
+    return dU.movedim(-4, -3), dS, dVh

@@ -1,0 +1,144 @@
+"""The full SVD Jacobian: closed form in O(N⁴) (DESIGN.md D7) and aligned finite differences (D9)."""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Optional
+
+import torch
+from torch import Tensor
+
+from . import _ops, reference
+from ._align import align_svd
+from .autograd import _use_kernels
+from .linalg import _check_matrix, _check_tol, svd
+
+__all__ = ["DEFAULT_MAX_BYTES", "SVDJacobian", "finite_difference_jacobian", "svd_jacobian"]
+
+#: Default memory budget of :func:`svd_jacobian`'s output (2 GiB).
+DEFAULT_MAX_BYTES = 2 * 1024**3
+
+
+class SVDJacobian(NamedTuple):
+    """The thin SVD of ``A (*, M, N)`` and its Jacobian, in the layout of ``torch.func.jacrev``.
+
+    ``dU[..., a, k, i, j] = ∂U[a, k]/∂A[i, j]`` (``(*, M, K, M, N)``),
+    ``dS[..., k, i, j] = ∂S[k]/∂A[i, j]`` (``(*, K, M, N)``),
+    ``dVh[..., k, b, i, j] = ∂Vh[k, b]/∂A[i, j]`` (``(*, K, N, M, N)``).
+    """
+
+    U: Tensor
+    S: Tensor
+    Vh: Tensor
+    dU: Tensor
+    dS: Tensor
+    dVh: Tensor
+
+
+def _gb(n: float) -> str:
+    return f"{n / 1e9:.3g} GB"
+
+
+def jacobian_nbytes(shape, dtype: torch.dtype) -> int:
+    """Bytes of the (dU, dS, dVh) of :func:`svd_jacobian` for an input of ``shape``."""
+    *batch, M, N = shape
+    K = min(M, N)
+    return math.prod(batch) * K * M * N * (M + 1 + N) * torch.empty((), dtype=dtype).element_size()
+
+
+def svd_jacobian(
+    A: Tensor, *, degenerate_tol: Optional[float] = None, max_bytes: int = DEFAULT_MAX_BYTES
+) -> SVDJacobian:
+    r"""The thin SVD of ``A`` and its full Jacobian in closed form (paper Eqs. 7–9).
+
+    The O(N⁴) factorisation of DESIGN.md D7 — the size of the answer — instead of the O(N⁵) of
+    solving the paper's 2×2 systems for every entry or of ``torch.func.jacfwd``. At repeated
+    or zero singular values it is the minimum-norm Jacobian (DESIGN.md D2): finite, and exact
+    when contracted with gauge-invariant functions (see :func:`torch_svdjac.svd`).
+
+    Args:
+        A: ``(*, M, N)`` float32/float64 tensor.
+        degenerate_tol: absolute degeneracy tolerance (default: DESIGN.md D8, per matrix).
+        max_bytes: refuse, before allocating, an output larger than this (default 2 GiB).
+            For large N use vector products instead: ``torch.autograd.grad`` /
+            ``torch.func.vjp`` or ``torch.func.jvp`` through :func:`torch_svdjac.svd`
+            cost O(N³) each.
+
+    Returns:
+        :class:`SVDJacobian` ``(U, S, Vh, dU, dS, dVh)``. ``U, S, Vh`` are differentiable as
+        from :func:`torch_svdjac.svd`; the Jacobian is differentiable too when ``A``
+        requires grad (it is then computed by ``reference.py``).
+
+    Raises:
+        ValueError: the output would exceed ``max_bytes`` (the message states its size), or
+            any condition :func:`torch_svdjac.svd` rejects.
+
+    Example:
+        >>> import torch, torch_svdjac
+        >>> A = torch.tensor([[3.0, 0.0], [0.0, 2.0]], dtype=torch.float64)
+        >>> J = torch_svdjac.svd_jacobian(A)
+        >>> J.dS[0]  # ∂s_0/∂A = u_0 v_0ᵀ
+        tensor([[1., 0.],
+                [0., 0.]], dtype=torch.float64)
+    """
+    _check_matrix(A, "A", "svd_jacobian")
+    tol = _check_tol(degenerate_tol, "svd_jacobian")
+    nbytes = jacobian_nbytes(A.shape, A.dtype)
+    if nbytes > max_bytes:
+        *batch, M, N = A.shape
+        K = min(M, N)
+        per = A.element_size() * math.prod(batch)
+        raise ValueError(
+            f"svd_jacobian(): the Jacobian of argument 'A' with shape {tuple(A.shape)} ({A.dtype}) needs "
+            f"{_gb(nbytes)} (dU {_gb(per * M * K * M * N)}, dS {_gb(per * K * M * N)}, dVh {_gb(per * K * N * M * N)}), "
+            f"more than max_bytes = {_gb(max_bytes)}. Pass a larger max_bytes, split the batch, or use "
+            "vector-Jacobian / Jacobian-vector products through torch_svdjac.svd (O(N³) each)."
+        )
+    U, S, Vh = svd(A, degenerate_tol=tol)
+    if _use_kernels(U, S, Vh):
+        dU, dS, dVh = _ops.svd_jacobian(U, S, Vh, tol)
+    else:
+        dU, dS, dVh = reference.svd_jacobian(U, S, Vh, tol)
+    return SVDJacobian(U, S, Vh, dU, dS, dVh)
+
+
+def finite_difference_jacobian(A: Tensor, *, step: Optional[float] = None) -> SVDJacobian:
+    r"""The SVD Jacobian by central differences with the sign and basis alignment of the
+    paper's §2.3 (DESIGN.md D9). O(N⁵): a check of :func:`svd_jacobian`, not a substitute.
+
+    Each perturbed SVD of ``A ± h e_i e_jᵀ`` is aligned to the SVD of ``A``: column pairs
+    flipped to match signs, each cluster of singular values closer than ``h`` rotated onto
+    the reference basis (orthogonal Procrustes), left and right vectors of singular values
+    below ``h`` aligned separately. Without this, LAPACK's independent sign choices make the
+    quotients meaningless.
+
+    Args:
+        A: ``(*, M, N)`` float32/float64 tensor.
+        step: the step ``h`` (absolute); default ``eps(dtype)^(1/3) · s_max`` per matrix.
+
+    Returns:
+        :class:`SVDJacobian` in the layout of :func:`svd_jacobian` (not differentiable).
+    """
+    _check_matrix(A, "A", "finite_difference_jacobian")
+    if step is not None and not (math.isfinite(step) and step > 0):
+        raise ValueError(f"finite_difference_jacobian(): argument 'step' must be a positive number, got {step!r}")
+    *batch, M, N = A.shape
+    K = min(M, N)
+    with torch.no_grad():
+        U, S, Vh = svd(A)
+        flat = [t.reshape(-1, *t.shape[len(batch):]) for t in (A, U, S, Vh)]
+        eye = torch.eye(M * N, dtype=A.dtype, device=A.device).view(M * N, M, N)
+        out = {"dU": [], "dS": [], "dVh": []}
+        for a, u, s, vh in zip(*flat):
+            smax = float(s[0]) if K else 0.0
+            h = step if step is not None else torch.finfo(A.dtype).eps ** (1 / 3) * (smax if smax > 0 else 1.0)
+            perturbed = torch.cat([a + h * eye, a - h * eye])  # (2 M N, M, N)
+            Up, Sp, Vhp = align_svd(*svd(perturbed), u, s, vh, tol=h)
+            diff = [(x[: M * N] - x[M * N :]) / (2 * h) for x in (Up, Sp, Vhp)]  # leading (i, j)
+            out["dU"].append(diff[0].permute(1, 2, 0).reshape(M, K, M, N))
+            out["dS"].append(diff[1].mT.reshape(K, M, N))
+            out["dVh"].append(diff[2].permute(1, 2, 0).reshape(K, N, M, N))
+        J = {
+            k: (torch.stack(v) if v else A.new_empty((0, *shape))).reshape(*batch, *shape)
+            for (k, v), shape in zip(out.items(), [(M, K, M, N), (K, M, N), (K, N, M, N)])
+        }
+    return SVDJacobian(U, S, Vh, J["dU"], J["dS"], J["dVh"])
