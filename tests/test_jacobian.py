@@ -1,0 +1,232 @@
+"""svd_jacobian (DESIGN.md D7) and finite_difference_jacobian (D9)."""
+import mpmath
+import pytest
+import torch
+
+import torch_svdjac
+from torch_svdjac import reference
+from helpers import W, det_fixed, essential, with_spectrum
+
+SHAPES = [(3, 3), (5, 3), (3, 5), (6, 6), (4, 7)]
+
+
+def jacfwd_torch(A):
+    return torch.func.jacfwd(lambda A: tuple(torch.linalg.svd(A, full_matrices=False)))(A)
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_matches_torch_jacfwd(gen, shape):
+    A = torch.randn(shape, generator=gen, dtype=torch.float64)
+    J = torch_svdjac.svd_jacobian(A)
+    dU, dS, dVh = jacfwd_torch(A)
+    assert J.dU.shape == dU.shape and J.dS.shape == dS.shape and J.dVh.shape == dVh.shape
+    for ours, theirs in ((J.dU, dU), (J.dS, dS), (J.dVh, dVh)):
+        torch.testing.assert_close(ours, theirs, atol=1e-12, rtol=0)
+    for ours, theirs in zip(J[:3], torch.linalg.svd(A, full_matrices=False)):
+        torch.testing.assert_close(ours, theirs)
+
+
+def test_batched_matches_vmap_jacfwd(gen):
+    A = torch.randn(2, 3, 4, 3, generator=gen, dtype=torch.float64)
+    J = torch_svdjac.svd_jacobian(A)
+    want = torch.func.vmap(torch.func.vmap(jacfwd_torch))(A)
+    for ours, theirs in zip(J[3:], want):
+        torch.testing.assert_close(ours, theirs, atol=1e-12, rtol=0)
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_matches_backward_and_jvp(gen, shape):
+    """The same numbers as svd's VJP and JVP, contracted with random cotangents/tangents."""
+    A = torch.randn(shape, generator=gen, dtype=torch.float64)
+    J = torch_svdjac.svd_jacobian(A)
+    gU, gS, gVh = (torch.randn(t.shape, generator=gen, dtype=A.dtype) for t in J[:3])
+    dA = torch.randn(shape, generator=gen, dtype=A.dtype)
+    gA = torch.ops.svdjac.svd_backward(gU, gS, gVh, *J[:3], False, None)
+    vjp = torch.einsum("akij,ak->ij", J.dU, gU) + torch.einsum("kij,k->ij", J.dS, gS) + torch.einsum("kbij,kb->ij", J.dVh, gVh)
+    torch.testing.assert_close(vjp, gA, atol=1e-12, rtol=0)
+    tangents = torch.ops.svdjac.svd_jvp(dA, *J[:3], False, None)
+    for jac, tangent in zip(J[3:], tangents):
+        torch.testing.assert_close(torch.einsum("...ij,ij->...", jac, dA), tangent, atol=1e-12, rtol=0)
+
+
+def test_kernel_matches_reference(gen):
+    for dtype, atol in ((torch.float64, 1e-13), (torch.float32, 1e-4)):
+        for shape in [(3, 3), (2, 5, 3), (3, 6), (4, 4)]:
+            A = torch.randn(shape, generator=gen, dtype=torch.float64).to(dtype)
+            U, S, Vh = torch_svdjac.svd(A)
+            for ours, theirs in zip(torch.ops.svdjac.svd_jacobian(U, S, Vh, None), reference.svd_jacobian(U, S, Vh, None)):
+                torch.testing.assert_close(ours, theirs, atol=atol, rtol=0)
+
+
+def test_opcheck(gen):
+    for shape in [(3, 3), (2, 4, 3), (3, 5), (0, 3, 3), (2, 0)]:
+        A = torch.randn(shape, generator=gen, dtype=torch.float64)
+        U, S, Vh = torch_svdjac.svd(A)
+        for tol in (None, 1e-3):
+            torch.library.opcheck(torch.ops.svdjac.svd_jacobian.default, (U, S, Vh, tol))
+
+
+def test_bit_identical_across_thread_counts(gen):
+    for A in (torch.randn(500, 3, 3, generator=gen, dtype=torch.float64), torch.randn(20, 10, 10, generator=gen, dtype=torch.float64)):
+        outs = []
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            outs.append(torch_svdjac.svd_jacobian(A))
+        for a, b in zip(*outs):
+            assert torch.equal(a, b)
+
+
+# --------------------------------------------------------------------------- high precision
+def mp_svd(A):
+    U, S, Vh = mpmath.svd_r(mpmath.matrix(A), full_matrices=False)
+    return U, S, Vh
+
+
+def mp_aligned_jacobian(A_list, U_ref, Vh_ref, h=mpmath.mpf("1e-18")):
+    """Central differences at 40 digits, each perturbed SVD sign-aligned to (U_ref, Vh_ref)."""
+    M, N = len(A_list), len(A_list[0])
+    K = min(M, N)
+
+    def aligned(A):
+        U, S, Vh = mp_svd(A)
+        for k in range(K):
+            dot = sum(U[a, k] * U_ref[a][k] for a in range(M)) + sum(Vh[k, b] * Vh_ref[k][b] for b in range(N))
+            if dot < 0:
+                for a in range(M):
+                    U[a, k] = -U[a, k]
+                for b in range(N):
+                    Vh[k, b] = -Vh[k, b]
+        return U, S, Vh
+
+    dU = [[[[0] * N for _ in range(M)] for _ in range(K)] for _ in range(M)]
+    dS = [[[0] * N for _ in range(M)] for _ in range(K)]
+    dVh = [[[[0] * N for _ in range(M)] for _ in range(N)] for _ in range(K)]
+    for i in range(M):
+        for j in range(N):
+            plus = [[mpmath.mpf(x) for x in row] for row in A_list]
+            minus = [[mpmath.mpf(x) for x in row] for row in A_list]
+            plus[i][j] += h
+            minus[i][j] -= h
+            (Up, Sp, Vp), (Um, Sm, Vm) = aligned(plus), aligned(minus)
+            for k in range(K):
+                dS[k][i][j] = (Sp[k] - Sm[k]) / (2 * h)
+                for a in range(M):
+                    dU[a][k][i][j] = (Up[a, k] - Um[a, k]) / (2 * h)
+                for b in range(N):
+                    dVh[k][b][i][j] = (Vp[k, b] - Vm[k, b]) / (2 * h)
+    return [torch.tensor([[[[float(x) for x in r] for r in m] for m in l] for l in dU], dtype=torch.float64),
+            torch.tensor([[[float(x) for x in r] for r in m] for m in dS], dtype=torch.float64),
+            torch.tensor([[[[float(x) for x in r] for r in m] for m in l] for l in dVh], dtype=torch.float64)]
+
+
+@pytest.mark.parametrize("shape", [(3, 3), (3, 2), (2, 4)])
+def test_matches_40_digit_reference(gen, shape):
+    with mpmath.workdps(40):
+        A = torch.randn(shape, generator=gen, dtype=torch.float64)
+        J = torch_svdjac.svd_jacobian(A)
+        ref = mp_aligned_jacobian(A.tolist(), J.U.tolist(), J.Vh.tolist())
+    for ours, theirs in zip(J[3:], ref):
+        torch.testing.assert_close(ours, theirs, atol=1e-12, rtol=0)
+
+
+# --------------------------------------------------------------------------- degenerate inputs
+def rotation_jacobian(J):
+    """∂R/∂A for R = U_f W V_fᵀ with det-fixed factors, contracted from a full Jacobian."""
+    Uf, Vf = det_fixed(J.U, J.Vh)
+    du = J.U.new_ones(3)
+    du[2] = Uf[0, 2] / J.U[0, 2] if J.U[0, 2] != 0 else torch.sign(torch.det(J.U))
+    dv = J.U.new_ones(3)
+    dv[2] = torch.sign(torch.det(J.Vh.mT))
+    dUf = J.dU * du[None, :, None, None]  # column fixes are constants
+    dVf = J.dVh.permute(1, 0, 2, 3) * dv[None, :, None, None]  # dV[b, k, i, j]
+    return torch.einsum("akij,kl,bl->abij", dUf, W, Vf) + torch.einsum("ak,kl,blij->abij", Uf, W, dVf)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_essential_rotation_jacobian_matches_aligned_fd(seed):
+    E = essential(torch.Generator().manual_seed(seed))
+    J = torch_svdjac.svd_jacobian(E)
+    assert all(bool(torch.isfinite(t).all()) for t in J)
+    fd = torch_svdjac.finite_difference_jacobian(E)
+    torch.testing.assert_close(rotation_jacobian(J), rotation_jacobian(fd), atol=1e-6, rtol=0)
+    # minimum norm: no component along the unresolvable in-cluster rotation (D2: x + y = 0)
+    omega_u = torch.einsum("am,akij->mkij", J.U, J.dU)
+    omega_v = torch.einsum("bm,kbij->mkij", J.Vh.mT, J.dVh)
+    assert (omega_u[0, 1] + omega_v[0, 1]).abs().max() < 1e-12
+
+
+def test_repeated_and_zero_projectors(gen):
+    """Spectrum (2, 2, 1, 0) in a 5 x 4 matrix: the projector onto the repeated pair and the
+    null-vector outer products, contracted from svd_jacobian, match aligned differences."""
+    A = with_spectrum(gen, [2.0, 2.0, 1.0, 0.0], 5, 4)
+    J = torch_svdjac.svd_jacobian(A)
+    fd = torch_svdjac.finite_difference_jacobian(A)
+
+    def d_projector(J, cols, left=True):
+        X = J.U[:, cols] if left else J.Vh[cols].mT
+        dX = J.dU[:, cols] if left else J.dVh[cols].permute(1, 0, 2, 3)
+        d = torch.einsum("akij,bk->abij", dX, X)
+        return d + d.permute(1, 0, 2, 3)
+
+    for cols in (slice(0, 2), slice(2, 3)):
+        for left in (True, False):
+            torch.testing.assert_close(d_projector(J, cols, left), d_projector(fd, cols, left), atol=1e-6, rtol=0)
+    vcol = slice(3, 4)
+    torch.testing.assert_close(d_projector(J, vcol, False), d_projector(fd, vcol, False), atol=1e-6, rtol=0)
+
+
+# --------------------------------------------------------------------------- finite differences
+@pytest.mark.parametrize("shape", [(3, 3), (5, 3), (3, 5), (2, 4, 4)])
+def test_finite_differences_match_closed_form(gen, shape):
+    A = torch.randn(shape, generator=gen, dtype=torch.float64)
+    J, fd = torch_svdjac.svd_jacobian(A), torch_svdjac.finite_difference_jacobian(A)
+    for ours, theirs in zip(J[3:], fd[3:]):
+        scale = max(1.0, float(ours.abs().max()))
+        assert float((ours - theirs).abs().max()) < 1e-6 * scale
+
+
+def test_naive_differences_fail_where_aligned_ones_do_not(gen):
+    """At s_3 = 0 the perturbed SVD of A ± h e_i e_jᵀ flips u_3 or v_3 (s_3 = |δ| ≥ 0): naive
+    quotients of LAPACK's output are O(1/h) garbage; aligned ones match the closed form."""
+    A = with_spectrum(gen, [3.0, 2.0, 0.0], 3, 3)
+    J = torch_svdjac.svd_jacobian(A)
+    h = 1e-6
+    naive_dU, naive_dVh = torch.zeros_like(J.dU), torch.zeros_like(J.dVh)
+    for i in range(3):
+        for j in range(3):
+            E = torch.zeros(3, 3, dtype=A.dtype)
+            E[i, j] = h
+            (Up, _, Vhp), (Um, _, Vhm) = torch.linalg.svd(A + E), torch.linalg.svd(A - E)
+            naive_dU[..., i, j], naive_dVh[..., i, j] = (Up - Um) / (2 * h), (Vhp - Vhm) / (2 * h)
+    error = max(float((naive_dU - J.dU).abs().max()), float((naive_dVh - J.dVh).abs().max()))
+    assert error > 1e3
+    fd = torch_svdjac.finite_difference_jacobian(A, step=h)
+    torch.testing.assert_close(fd.dU, J.dU, atol=1e-6, rtol=0)
+    torch.testing.assert_close(fd.dVh, J.dVh, atol=1e-6, rtol=0)
+
+
+class TestInputs:
+    def test_budget_refused_before_allocating(self):
+        A = torch.zeros(128, 128, dtype=torch.float64)
+        with pytest.raises(ValueError, match=r"needs 4\.31 GB .*max_bytes = 2\.15 GB"):
+            torch_svdjac.svd_jacobian(A)
+        with pytest.raises(ValueError, match="max_bytes"):
+            torch_svdjac.svd_jacobian(torch.zeros(4, 4), max_bytes=100)
+
+    def test_bad_arguments(self):
+        with pytest.raises(TypeError, match="argument 'A'"):
+            torch_svdjac.svd_jacobian(torch.zeros(3, 3, dtype=torch.int32))
+        with pytest.raises(ValueError, match="at least 2 dimensions"):
+            torch_svdjac.finite_difference_jacobian(torch.zeros(3))
+        with pytest.raises(ValueError, match="step"):
+            torch_svdjac.finite_difference_jacobian(torch.eye(3), step=-1.0)
+
+    def test_empty(self):
+        J = torch_svdjac.svd_jacobian(torch.zeros(0, 3, 2, dtype=torch.float64))
+        assert J.dU.shape == (0, 3, 2, 3, 2) and J.dS.shape == (0, 2, 3, 2) and J.dVh.shape == (0, 2, 2, 3, 2)
+        fd = torch_svdjac.finite_difference_jacobian(torch.zeros(0, 3, 2, dtype=torch.float64))
+        assert fd.dU.shape == J.dU.shape
+
+    def test_differentiable_when_input_requires_grad(self, gen):
+        A = torch.randn(3, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+        assert torch.autograd.gradcheck(lambda A: torch_svdjac.svd_jacobian(A).dS, (A,))

@@ -1,0 +1,92 @@
+"""Covariance propagation (Eq. 10) and chi-square tools, against Monte-Carlo and mpmath."""
+import math
+
+import mpmath
+import pytest
+import torch
+
+import torch_svdjac
+from torch_svdjac.uncertainty import chi2_radius, covariance_of, coverage, mahalanobis, propagate_covariance
+
+
+def test_propagate_covariance_shapes_and_values(gen):
+    J = torch.randn(2, 3, 4, 5, generator=gen, dtype=torch.float64)  # y (2, 3), x (4, 5)
+    cov = torch.randn(20, 20, generator=gen, dtype=torch.float64)
+    cov = cov @ cov.T
+    out = propagate_covariance(J, cov)
+    Jf = J.reshape(6, 20)
+    torch.testing.assert_close(out, Jf @ cov @ Jf.T)
+    batched = propagate_covariance(torch.stack([J, 2 * J]), torch.stack([cov, cov]), batch_dims=1)
+    torch.testing.assert_close(batched[1], 4 * out)
+    with pytest.raises(ValueError, match="do not multiply"):
+        propagate_covariance(J, torch.eye(7, dtype=torch.float64))
+    with pytest.raises(ValueError, match="argument 'cov'"):
+        propagate_covariance(J, torch.ones(20, 3, dtype=torch.float64))
+
+
+def test_svd_jacobian_covariance_matches_monte_carlo(gen):
+    """Λ_S from dS of svd_jacobian vs the sample covariance of S under small iid noise."""
+    A = torch.randn(4, 3, generator=gen, dtype=torch.float64)
+    sigma = 1e-4
+    J = torch_svdjac.svd_jacobian(A)
+    cov_S = propagate_covariance(J.dS, sigma**2 * torch.eye(12, dtype=torch.float64))
+    samples = torch.linalg.svdvals(A + sigma * torch.randn(20000, 4, 3, generator=gen, dtype=torch.float64))
+    mc = torch.cov(samples.T)
+    assert abs(float(cov_S.trace() / mc.trace()) - 1) < 0.05
+    torch.testing.assert_close(cov_S, mc, atol=0.1 * float(mc.diagonal().max()), rtol=0)
+
+
+@pytest.mark.parametrize("mode", ["rev", "fwd"])
+def test_covariance_of_through_svd(gen, mode):
+    """Covariance of the projector onto the top singular pair of a noisy matrix, by torch.func."""
+    A = torch.randn(3, 3, generator=gen, dtype=torch.float64)
+    sigma = 1e-4
+
+    def fn(A):
+        U = torch_svdjac.svd(A).U
+        return U[:, :2] @ U[:, :2].T
+
+    y, cov = covariance_of(fn, A, sigma**2 * torch.eye(9, dtype=torch.float64), mode=mode)
+    assert y.shape == (3, 3) and cov.shape == (9, 9)
+    noisy = A + sigma * torch.randn(5000, 3, 3, generator=gen, dtype=torch.float64)
+    U = torch.linalg.svd(noisy).U[..., :2]
+    mc = torch.cov((U @ U.mT).reshape(5000, 9).T)
+    assert abs(float(cov.trace() / mc.trace()) - 1) < 0.08
+
+
+def test_covariance_of_checks_arguments():
+    with pytest.raises(ValueError, match="mode"):
+        covariance_of(torch.sin, torch.zeros(2), torch.eye(2), mode="central")
+    with pytest.raises(ValueError, match="cov_x"):
+        covariance_of(torch.sin, torch.zeros(2), torch.eye(3))
+
+
+@pytest.mark.parametrize("dof", [1, 2, 3, 7])
+@pytest.mark.parametrize("p", [0.5, 0.75, 0.99])
+def test_chi2_radius_against_mpmath(dof, p):
+    k = chi2_radius(p, dof)
+    assert abs(float(mpmath.gammainc(dof / 2, 0, k * k / 2, regularized=True)) - p) < 1e-10
+
+
+def test_chi2_radius_paper_value_and_errors():
+    assert abs(chi2_radius(0.75, 2) - 1.665) < 5e-4
+    with pytest.raises(ValueError, match="'p'"):
+        chi2_radius(1.0, 2)
+    with pytest.raises(ValueError, match="'dof'"):
+        chi2_radius(0.5, 0)
+
+
+def test_mahalanobis_and_coverage_rank_deficient(gen):
+    """A covariance of rank 2 in 3-D (like F's rank 7 in 9-D): pseudo-inverse, 2 dof."""
+    L = torch.randn(3, 2, generator=gen, dtype=torch.float64)
+    cov = L @ L.T
+    mean = torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)
+    samples = mean + torch.randn(40000, 2, generator=gen, dtype=torch.float64) @ L.T
+    assert abs(coverage(samples, mean, cov, 0.75) - 0.75) < 0.01
+    assert abs(coverage(samples, mean, cov, 0.5) - 0.5) < 0.01
+    d = mahalanobis(samples[:5], mean, cov)
+    z = torch.linalg.lstsq(L, (samples[:5] - mean).T).solution.T
+    torch.testing.assert_close(d, z.norm(dim=-1))
+    with pytest.raises(ValueError, match="do not match"):
+        mahalanobis(samples, mean[:2], cov)
+    assert math.isfinite(float(d.sum()))
