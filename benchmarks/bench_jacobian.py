@@ -1,0 +1,118 @@
+"""Full SVD Jacobian: torch_svdjac.svd_jacobian vs torch.func over torch.linalg.svd, aligned
+finite differences, and the cost of merely writing the output — measured in one run.
+
+    python benchmarks/bench_jacobian.py            # the README table
+    python benchmarks/bench_jacobian.py --quick    # small sizes only
+    python benchmarks/bench_jacobian.py --no-memory
+
+Times are medians; "x" columns are (their time) / (svd_jacobian time), so > 1 means
+svd_jacobian is faster; "floor" is svd_jacobian / fill (1 = as fast as writing the answer).
+Peak memory is the growth of the peak RSS of a fresh process running one call.
+"""
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import time
+
+import torch
+
+import torch_svdjac
+from torch_svdjac.jacobian import jacobian_nbytes
+
+
+def svd_tuple(A):
+    return tuple(torch.linalg.svd(A, full_matrices=False))
+
+
+def methods(A):
+    batched = A.dim() == 3
+    jf = torch.func.jacfwd(svd_tuple)
+    jr = torch.func.jacrev(svd_tuple)
+    n = jacobian_nbytes(A.shape, A.dtype) // A.element_size()
+    return {
+        "svd_jacobian": lambda: torch_svdjac.svd_jacobian(A),
+        "jacfwd": (lambda: torch.func.vmap(jf)(A)) if batched else (lambda: jf(A)),
+        "jacrev": (lambda: torch.func.vmap(jr)(A)) if batched else (lambda: jr(A)),
+        "finite_diff": lambda: torch_svdjac.finite_difference_jacobian(A),
+        "fill": lambda: torch.empty(n, dtype=A.dtype).fill_(1.0),
+    }
+
+
+def timeit(fn, budget=1.0, min_reps=3, max_reps=50):
+    fn()  # warm-up (and first-touch of the allocator)
+    times = []
+    start = time.perf_counter()
+    while len(times) < min_reps or (time.perf_counter() - start < budget and len(times) < max_reps):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def make(shape, seed=0):
+    return torch.randn(shape, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+
+
+def peak_memory(shape, method):
+    """Peak-RSS growth (bytes) of one call in a fresh process."""
+    code = (
+        "import resource, torch, sys, json\n"
+        "sys.path.insert(0, 'benchmarks')\n"
+        "from bench_jacobian import methods, make\n"
+        f"fn = methods(make({tuple(shape)!r}))[{method!r}]\n"
+        "before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+        "fn()\n"
+        "print(json.dumps((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) * 1024))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def fmt_time(t):
+    return f"{t * 1e3:9.2f} ms" if t >= 1e-3 else f"{t * 1e6:9.1f} us"
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="only N <= 16 and a batch of 10^3")
+    parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory column")
+    parser.add_argument("--skip-fd-above", type=int, default=64, help="skip finite differences above this N")
+    args = parser.parse_args()
+
+    if args.quick:
+        shapes = [(3, 3), (8, 8), (16, 16), (12, 6), (6, 12), (1000, 3, 3)]
+    else:
+        shapes = [(3, 3), (8, 8), (16, 16), (32, 32), (64, 64), (48, 24), (24, 48), (10000, 3, 3)]
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, float64")
+    header = (
+        f"{'shape':>14} {'output':>9} {'svd_jacobian':>13} {'jacfwd':>13} {'x':>6} {'jacrev':>13} {'x':>6} "
+        f"{'finite_diff':>13} {'x':>6} {'fill':>13} {'floor':>6}"
+    )
+    if not args.no_memory:
+        header += f" {'peak MB (ours/jacfwd)':>22}"
+    print(header)
+    for shape in shapes:
+        A = make(shape)
+        ms = methods(A)
+        N = max(shape[-2:])
+        t = {}
+        for name, fn in ms.items():
+            if name == "finite_diff" and N > args.skip_fd_above:
+                t[name] = float("nan")
+                continue
+            t[name] = timeit(fn)
+        ours = t["svd_jacobian"]
+        row = (
+            f"{'x'.join(map(str, shape)):>14} {jacobian_nbytes(shape, A.dtype) / 1e6:7.1f}MB {fmt_time(ours):>13} "
+            f"{fmt_time(t['jacfwd']):>13} {t['jacfwd'] / ours:6.1f} {fmt_time(t['jacrev']):>13} {t['jacrev'] / ours:6.1f} "
+            f"{fmt_time(t['finite_diff']):>13} {t['finite_diff'] / ours:6.1f} {fmt_time(t['fill']):>13} {ours / t['fill']:6.2f}"
+        )
+        if not args.no_memory:
+            row += f" {peak_memory(shape, 'svd_jacobian') / 1e6:10.1f} / {peak_memory(shape, 'jacfwd') / 1e6:9.1f}"
+        print(row, flush=True)
+
+
+if __name__ == "__main__":
+    main()
