@@ -4,6 +4,7 @@
 #include <torch/library.h>
 
 #include "ops.h"
+#include "small.h"
 
 extern "C" {
 // `import torch_svdjac._C` runs the static registrations below.
@@ -21,6 +22,9 @@ TORCH_LIBRARY(svdjac, m) {
   m.def(
       "svd_jvp(Tensor dA, Tensor U, Tensor S, Tensor Vh, bool full_matrices, float? tol) "
       "-> (Tensor dU, Tensor dS, Tensor dVh)");
+  // Which kernels serve small matrices: 0 auto, 1 LAPACK/ATen only, 2 fused where possible.
+  m.def("_set_path(int path) -> ()", [](int64_t path) { svdjac::set_path(path); });
+  m.def("_get_path() -> int", []() { return svdjac::get_path(); });
   m.def("svd_jacobian(Tensor U, Tensor S, Tensor Vh, float? tol) -> (Tensor dU, Tensor dS, Tensor dVh)");
 }
 

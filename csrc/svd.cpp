@@ -1,6 +1,7 @@
 // Forward SVD through ATen/LAPACK, parallel over the batch.
 #include "common.h"
 #include "ops.h"
+#include "small.h"
 
 namespace svdjac {
 
@@ -32,12 +33,27 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> svd(const at::Tensor& A_in, bool 
     U.copy_(at::eye(M, ku, A.options()).expand({b, M, ku}));
     Vh.copy_(at::eye(kv, N, A.options()).expand({b, kv, N}));
   } else {
-    for_each_chunk(b, 4 * M * N * K, [&](int64_t begin, int64_t end) {
-      at::AutoDispatchBelowADInplaceOrView guard;
-      auto [u, s, vh] = at::linalg_svd(Af.narrow(0, begin, end - begin), full_matrices);
-      U.narrow(0, begin, end - begin).copy_(u);
-      S.narrow(0, begin, end - begin).copy_(s);
-      Vh.narrow(0, begin, end - begin).copy_(vh);
+    const bool small = use_small_path(M, N);
+    AT_DISPATCH_FLOATING_TYPES(A.scalar_type(), "svd", [&] {
+      const scalar_t* a = Af.const_data_ptr<scalar_t>();
+      scalar_t* u = U.data_ptr<scalar_t>();
+      scalar_t* s = S.data_ptr<scalar_t>();
+      scalar_t* vh = Vh.data_ptr<scalar_t>();
+      const int64_t bs = Af.stride(0), rs = Af.stride(1), cs = Af.stride(2);
+      for_each_chunk(b, 4 * M * N * K, [&](int64_t begin, int64_t end) {
+        if (small) {
+          small_svd<scalar_t>(a + begin * bs, bs, rs, cs, end - begin, M, N, full_matrices,
+                              u + begin * M * ku, s + begin * K, vh + begin * kv * N);
+        } else {
+          at::AutoDispatchBelowADInplaceOrView guard;
+          auto [lu, ls, lvh] = at::linalg_svd(Af.narrow(0, begin, end - begin), full_matrices);
+          U.narrow(0, begin, end - begin).copy_(lu);
+          S.narrow(0, begin, end - begin).copy_(ls);
+          Vh.narrow(0, begin, end - begin).copy_(lvh);
+        }
+        for (int64_t m = begin; m < end; ++m)
+          normalize_signs<scalar_t>(u + m * M * ku, vh + m * kv * N, M, N, ku, kv);
+      });
     });
   }
   std::vector<int64_t> shape(batch.begin(), batch.end());

@@ -2,6 +2,7 @@
 // columns of D6. Each chunk of the batch is processed with batched ATen ops.
 #include "common.h"
 #include "ops.h"
+#include "small.h"
 
 namespace svdjac {
 namespace {
@@ -81,6 +82,29 @@ Tensor svd_backward(const std::optional<Tensor>& gU, const std::optional<Tensor>
   Tensor gA = at::zeros({b, M, N}, U.options());
   if (K == 0 || !(gU || gS || gVh)) return gA.view(shape);
 
+  if (use_small_path(M, N)) {
+    const int64_t ku = U.size(-1), kv = Vh.size(-2);
+    auto contiguous = [](const std::optional<Tensor>& t) -> Tensor {
+      return t ? t->contiguous() : Tensor();
+    };
+    const Tensor gUc = contiguous(gUf), gSc = contiguous(gSf), gVhc = contiguous(gVhf);
+    const Tensor Uc = Uf.contiguous(), Sc = Sf.contiguous(), Vhc = Vhf.contiguous();
+    AT_DISPATCH_FLOATING_TYPES(U.scalar_type(), "svd_backward", [&] {
+      auto ptr = [](const Tensor& t) { return t.defined() ? t.const_data_ptr<scalar_t>() : nullptr; };
+      const scalar_t *gu = ptr(gUc), *gs = ptr(gSc), *gvh = ptr(gVhc);
+      const scalar_t *u = ptr(Uc), *s = ptr(Sc), *vh = ptr(Vhc);
+      scalar_t* ga = gA.data_ptr<scalar_t>();
+      const double tol_value = tol.value_or(0.0);
+      const double* tol_ptr = tol ? &tol_value : nullptr;
+      for_each_chunk(b, 8 * M * N * K, [&](int64_t begin, int64_t end) {
+        for (int64_t m = begin; m < end; ++m)
+          small_backward<scalar_t>(gu ? gu + m * M * ku : nullptr, gs ? gs + m * K : nullptr,
+                                   gvh ? gvh + m * kv * N : nullptr, u + m * M * ku, s + m * K,
+                                   vh + m * kv * N, M, N, ku, kv, tol_ptr, ga + m * M * N);
+      });
+    });
+    return gA.view(shape);
+  }
   for_each_chunk(b, 8 * M * N * K, [&](int64_t begin, int64_t end) {
     at::AutoDispatchBelowADInplaceOrView guard;
     const int64_t n = end - begin;

@@ -2,6 +2,7 @@
 // full_matrices columns of D6.
 #include "common.h"
 #include "ops.h"
+#include "small.h"
 
 namespace svdjac {
 namespace {
@@ -62,7 +63,24 @@ std::tuple<Tensor, Tensor, Tensor> svd_jvp(const Tensor& dA, const Tensor& U, co
   Tensor dU = at::zeros(Uf.sizes(), U.options());
   Tensor dS = at::zeros(Sf.sizes(), U.options());
   Tensor dVh = at::zeros(Vhf.sizes(), U.options());
-  if (K > 0) {
+  if (K > 0 && use_small_path(M, N)) {
+    const int64_t ku = U.size(-1), kv = Vh.size(-2);
+    const Tensor dAc = dAf.contiguous(), Uc = Uf.contiguous(), Sc = Sf.contiguous(),
+                 Vhc = Vhf.contiguous();
+    AT_DISPATCH_FLOATING_TYPES(U.scalar_type(), "svd_jvp", [&] {
+      const scalar_t *da = dAc.const_data_ptr<scalar_t>(), *u = Uc.const_data_ptr<scalar_t>(),
+                     *s = Sc.const_data_ptr<scalar_t>(), *vh = Vhc.const_data_ptr<scalar_t>();
+      scalar_t *du = dU.data_ptr<scalar_t>(), *ds = dS.data_ptr<scalar_t>(),
+               *dvh = dVh.data_ptr<scalar_t>();
+      const double tol_value = tol.value_or(0.0);
+      const double* tol_ptr = tol ? &tol_value : nullptr;
+      for_each_chunk(b, 8 * M * N * K, [&](int64_t begin, int64_t end) {
+        for (int64_t m = begin; m < end; ++m)
+          small_jvp<scalar_t>(da + m * M * N, u + m * M * ku, s + m * K, vh + m * kv * N, M, N,
+                              ku, kv, tol_ptr, du + m * M * ku, ds + m * K, dvh + m * kv * N);
+      });
+    });
+  } else if (K > 0) {
     for_each_chunk(b, 8 * M * N * K, [&](int64_t begin, int64_t end) {
       at::AutoDispatchBelowADInplaceOrView guard;
       const int64_t n = end - begin;

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import torch
 
+import torch_svdjac
 from torch_svdjac._align import align_svd
 
 W = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
@@ -66,10 +67,10 @@ def aligned_central_difference(fn, svd, A, dA, h=1e-6, ref=None):
     """(f(A + h dA) - f(A - h dA)) / 2h with each perturbed SVD aligned to A's (DESIGN.md D9).
 
     ``svd`` returns (U, S, Vh); ``fn`` maps them to a tensor. The reference SVD (``ref``, or
-    ``svd(A)``) is det-fixed first so that ``fn`` is evaluated on one branch throughout:
+    torch_svdjac's, whose branch its gradients follow) is det-fixed first so that ``fn`` is evaluated on one branch throughout:
     U W Vᵀ and U Wᵀ Vᵀ are both rotations, and a reflection inside the repeated pair swaps them.
     """
-    U0, S0, Vh0 = svd(A) if ref is None else ref
+    U0, S0, Vh0 = torch_svdjac.svd(A) if ref is None else ref
     U0f, V0f = det_fixed(U0, Vh0) if A.shape == (3, 3) else (U0, Vh0.mT)
     Vh0f = V0f.mT
     out = []
@@ -78,3 +79,17 @@ def aligned_central_difference(fn, svd, A, dA, h=1e-6, ref=None):
         U, S, Vh = align_svd(U, S, Vh, U0f, S0, Vh0f)
         out.append(fn(U, S, Vh))
     return (out[0] - out[1]) / (2 * h)
+
+
+def torch_svd(A, full_matrices=False):
+    """torch.linalg.svd with torch_svdjac's sign convention (differentiable; an independent
+    reference): each column of U has its first largest-magnitude entry positive, the matching
+    row of Vh flips with it, and extra rows of Vh are normalised on their own."""
+    U, S, Vh = torch.linalg.svd(A, full_matrices=full_matrices)
+    K = S.shape[-1]
+    Ud = U.detach()
+    du = torch.sign(torch.gather(Ud, -2, Ud.abs().argmax(-2, keepdim=True)))  # (..., 1, ku)
+    Vd = Vh.detach()
+    dv = torch.sign(torch.gather(Vd, -1, Vd.abs().argmax(-1, keepdim=True)))  # (..., kv, 1)
+    dv = torch.cat([du[..., 0, :K].unsqueeze(-1), dv[..., K:, :]], dim=-2)
+    return torch.return_types.linalg_svd((U * du, S, Vh * dv))

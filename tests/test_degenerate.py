@@ -7,13 +7,13 @@ import pytest
 import torch
 
 import torch_svdjac
-from helpers import aligned_central_difference, essential, essential_losses, rotation_from_essential, with_spectrum
+from helpers import torch_svd, aligned_central_difference, essential, essential_losses, rotation_from_essential, with_spectrum
 
 LOSSES = essential_losses()
 
 
 def thin_svd(A):
-    return torch.linalg.svd(A, full_matrices=False)
+    return torch_svd(A)
 
 
 def vjp(fn, svd, A, G):
@@ -99,9 +99,12 @@ class TestTolerance:
         A = with_spectrum(gen, [1.0 + 1e-9, 1.0, 0.5], 3, 3).requires_grad_()
         G = torch.randn(3, generator=gen, dtype=torch.float64)
         (ours,) = torch.autograd.grad((torch_svdjac.svd(A).U[:, 0] * G).sum(), A)
+        (untruncated,) = torch.autograd.grad((torch_svdjac.svd(A, degenerate_tol=0.0).U[:, 0] * G).sum(), A)
         (theirs,) = torch.autograd.grad((thin_svd(A).U[:, 0] * G).sum(), A)
         assert ours.abs().max() > 1e6  # the true derivative is ~1/gap
-        torch.testing.assert_close(ours, theirs, rtol=1e-6, atol=0)
+        torch.testing.assert_close(ours, untruncated, rtol=1e-12, atol=0)
+        # u_0 itself is only determined to eps/gap ~ 1e-7 here, so two SVD algorithms agree to that
+        torch.testing.assert_close(ours, theirs, rtol=0, atol=1e-5 * float(theirs.abs().max()))
 
     def test_explicit_tolerance_truncates(self, gen):
         """degenerate_tol above the gap truncates: invariant losses stay exact, the split of the

@@ -5,7 +5,7 @@ import torch.autograd.forward_ad as fwAD
 
 import torch_svdjac
 from torch_svdjac import reference
-from helpers import essential, with_spectrum
+from helpers import essential, torch_svd, with_spectrum
 
 SHAPES = [(3, 3), (5, 3), (3, 5), (4, 7, 6), (2, 6, 9)]
 
@@ -27,7 +27,7 @@ def test_jvp_matches_torch(gen, shape):
     A = torch.randn(shape, generator=gen, dtype=torch.float64)
     dA = torch.randn(shape, generator=gen, dtype=torch.float64)
     _, ours = torch.func.jvp(lambda A: tuple(torch_svdjac.svd(A)), (A,), (dA,))
-    _, theirs = torch.func.jvp(lambda A: tuple(torch.linalg.svd(A, full_matrices=False)), (A,), (dA,))
+    _, theirs = torch.func.jvp(lambda A: tuple(torch_svd(A)), (A,), (dA,))
     for a, b in zip(ours, theirs):
         torch.testing.assert_close(a, b, atol=1e-10, rtol=0)
 
@@ -76,7 +76,7 @@ def test_forward_ad_module(gen):
     # ... and against torch for the same gauge-invariant quantity (I - UUᵀ replaces U⊥U⊥ᵀ).
 
     def fn_torch(A):
-        U, S, Vh = torch.linalg.svd(A, full_matrices=False)
+        U, S, Vh = torch_svd(A)
         return U[:, :2] @ U[:, :2].T + (torch.eye(5, dtype=A.dtype) - U @ U.T) * S.sum()
 
     _, theirs = torch.func.jvp(fn_torch, (A,), (dA,))

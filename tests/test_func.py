@@ -3,6 +3,7 @@ import pytest
 import torch
 
 import torch_svdjac
+from helpers import torch_svd
 
 
 def ours(A):
@@ -10,7 +11,7 @@ def ours(A):
 
 
 def theirs(A):
-    return tuple(torch.linalg.svd(A, full_matrices=False))
+    return tuple(torch_svd(A))
 
 
 def scalar(svd):

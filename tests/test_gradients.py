@@ -5,7 +5,7 @@ import torch
 from torch.autograd import gradcheck, gradgradcheck
 
 import torch_svdjac
-from helpers import with_spectrum
+from helpers import torch_svd, with_spectrum
 
 SHAPES = [(3, 3), (5, 3), (3, 5), (4, 7, 6), (2, 6, 9)]
 
@@ -38,7 +38,7 @@ def test_gradients_match_torch(gen, shape):
     A = torch.randn(shape, generator=gen, dtype=torch.float64, requires_grad=True)
     w = loss_weights(gen, A)
     (ours,) = torch.autograd.grad(invariant_loss(*torch_svdjac.svd(A), w), A)
-    (theirs,) = torch.autograd.grad(invariant_loss(*torch.linalg.svd(A, full_matrices=False), w), A)
+    (theirs,) = torch.autograd.grad(invariant_loss(*torch_svd(A), w), A)
     torch.testing.assert_close(ours, theirs, atol=1e-10, rtol=0)
 
 
@@ -56,7 +56,7 @@ def test_full_matrices_gradients(gen, shape):
     ours = invariant_loss(U[..., :K], S, Vh[..., :K, :], w) + ((Up @ Up.mT) * wP).sum() + ((Vp @ Vp.mT) * wQ).sum()
     (g_ours,) = torch.autograd.grad(ours, A)
 
-    U2, S2, Vh2 = torch.linalg.svd(A, full_matrices=False)
+    U2, S2, Vh2 = torch_svd(A)
     theirs = (
         invariant_loss(U2, S2, Vh2, w)
         + ((torch.eye(M, dtype=A.dtype) - U2 @ U2.mT) * wP).sum()
@@ -70,10 +70,10 @@ def test_unused_outputs(gen):
     """Cotangents of unused outputs arrive as None; the result equals explicit zeros."""
     A = torch.randn(5, 4, generator=gen, dtype=torch.float64, requires_grad=True)
     (g_s,) = torch.autograd.grad(torch_svdjac.svd(A).S.sum(), A)
-    U, S, Vh = torch.linalg.svd(A, full_matrices=False)
+    U, S, Vh = torch_svd(A)
     torch.testing.assert_close(g_s, U @ Vh)
     (g_u,) = torch.autograd.grad((torch_svdjac.svd(A).U[:, :1] ** 2).sum(), A)
-    (g_u2,) = torch.autograd.grad((torch.linalg.svd(A, full_matrices=False).U[:, :1] ** 2).sum(), A)
+    (g_u2,) = torch.autograd.grad((torch_svd(A).U[:, :1] ** 2).sum(), A)
     torch.testing.assert_close(g_u, g_u2)
 
 
@@ -157,4 +157,4 @@ def test_double_backward_matches_torch(gen):
         (hv,) = torch.autograd.grad((g * v).sum(), A)
         return hv
 
-    torch.testing.assert_close(hvp(torch_svdjac.svd), hvp(lambda A: torch.linalg.svd(A, full_matrices=False)))
+    torch.testing.assert_close(hvp(torch_svdjac.svd), hvp(lambda A: torch_svd(A)))

@@ -5,13 +5,13 @@ import torch
 
 import torch_svdjac
 from torch_svdjac import reference
-from helpers import W, det_fixed, essential, with_spectrum
+from helpers import W, det_fixed, essential, torch_svd, with_spectrum
 
 SHAPES = [(3, 3), (5, 3), (3, 5), (6, 6), (4, 7)]
 
 
 def jacfwd_torch(A):
-    return torch.func.jacfwd(lambda A: tuple(torch.linalg.svd(A, full_matrices=False)))(A)
+    return torch.func.jacfwd(lambda A: tuple(torch_svd(A)))(A)
 
 
 @pytest.mark.parametrize("shape", SHAPES)
@@ -22,7 +22,7 @@ def test_matches_torch_jacfwd(gen, shape):
     assert J.dU.shape == dU.shape and J.dS.shape == dS.shape and J.dVh.shape == dVh.shape
     for ours, theirs in ((J.dU, dU), (J.dS, dS), (J.dVh, dVh)):
         torch.testing.assert_close(ours, theirs, atol=1e-12, rtol=0)
-    for ours, theirs in zip(J[:3], torch.linalg.svd(A, full_matrices=False)):
+    for ours, theirs in zip(J[:3], torch_svd(A)):
         torch.testing.assert_close(ours, theirs)
 
 

@@ -2,6 +2,7 @@
 values, after Papadopoulo & Lourakis, "Estimating the Jacobian of the Singular Value
 Decomposition" (ECCV 2000)."""
 from . import reference
+from ._ops import get_path, set_path
 from .autograd import SVDFunction
 from .jacobian import SVDJacobian, finite_difference_jacobian, svd_jacobian
 from .linalg import SVDResult, svd, svdvals
@@ -11,7 +12,9 @@ __all__ = [
     "SVDJacobian",
     "SVDResult",
     "finite_difference_jacobian",
+    "get_path",
     "reference",
+    "set_path",
     "svd",
     "svd_jacobian",
     "svdvals",

@@ -6,6 +6,7 @@ let ``torch.func`` transforms call them on batched tensors.
 """
 from __future__ import annotations
 
+import os
 from typing import Optional, Tuple
 
 import torch
@@ -14,6 +15,24 @@ from torch import Tensor
 from . import _C  # noqa: F401  (loads the operator library)
 
 _ops = torch.ops.svdjac
+
+_PATHS = {"auto": 0, "lapack": 1}
+
+
+def set_path(path: str) -> None:
+    """Chooses the CPU kernels: ``"auto"`` (default) runs the fused small-matrix kernels for
+    matrices up to 8 x 8 and LAPACK/ATen above; ``"lapack"`` runs LAPACK/ATen everywhere.
+    The environment variable ``SVDJAC_PATH`` sets it at import. Both paths return the same
+    sign convention (see :func:`torch_svdjac.svd`)."""
+    if path not in _PATHS:
+        raise ValueError(f"set_path(): argument 'path' must be one of {sorted(_PATHS)}, got {path!r}")
+    _ops._set_path(_PATHS[path])
+
+
+def get_path() -> str:
+    """The current kernel path (see :func:`set_path`)."""
+    code = _ops._get_path()
+    return next(name for name, c in _PATHS.items() if c == code)
 
 
 def svd(A: Tensor, full_matrices: bool) -> Tuple[Tensor, Tensor, Tensor]:
@@ -118,3 +137,6 @@ def _svd_jvp_vmap(info, in_dims, dA, U, S, Vh, full_matrices, tol):
 def _svd_jacobian_vmap(info, in_dims, U, S, Vh, tol):
     args = [_to_front(x, d, info.batch_size) for x, d in zip((U, S, Vh), in_dims)]
     return svd_jacobian(*args, tol), (0, 0, 0)
+
+
+set_path(os.environ.get("SVDJAC_PATH", "auto"))

@@ -1,0 +1,46 @@
+// Fused kernels for small matrices (max(M, N) <= kSmallMax): one-sided Jacobi SVD and the
+// per-matrix sign convention shared with the LAPACK path.
+#pragma once
+
+#include <cstdint>
+
+namespace svdjac {
+
+constexpr int kSmallMax = 8;
+
+// Whether the fused small-matrix kernels serve a shape; `path` is the dispatch switch
+// (0 auto, 1 always LAPACK/ATen, 2 fused wherever the shape allows).
+bool use_small_path(int64_t M, int64_t N);
+void set_path(int64_t path);
+int64_t get_path();
+
+// SVDs of `count` M x N matrices (element (i, j) of matrix m at a[m * bs + i * rs + j * cs])
+// into contiguous row-major U (count, M, ku), S (count, K), Vh (count, kv, N), with
+// ku = M | K and kv = N | K for full_matrices true | false. Each matrix's result is
+// independent of the others in the call.
+template <typename T>
+void small_svd(const T* a, int64_t bs, int64_t rs, int64_t cs, int64_t count, int M, int N,
+               bool full_matrices, T* U, T* S, T* Vh);
+
+// The sign convention of every svd path: column k < K of U has its first entry of largest
+// magnitude positive, and row k of Vh is flipped with it; extra columns of U and rows of Vh
+// (full_matrices) are normalised the same way on their own.
+template <typename T>
+void normalize_signs(T* U, T* Vh, int M, int N, int ku, int kv);
+
+// E, F (K x K, row-major, E[k][l] = 1/(s_l - s_k)) and Sinv of DESIGN.md D2/D3 with the
+// tolerance of D8 (tol == nullptr: the default 8 K eps s_max).
+template <typename T>
+void scalar_coupling(const T* S, int K, const double* tol, T* E, T* F, T* Sinv);
+
+// gA (M x N) = VJP of DESIGN.md D5/D6; gU, gS, gVh may be null (zero). Shapes as small_svd.
+template <typename T>
+void small_backward(const T* gU, const T* gS, const T* gVh, const T* U, const T* S, const T* Vh,
+                    int M, int N, int ku, int kv, const double* tol, T* gA);
+
+// (dU, dS, dVh) = JVP of DESIGN.md D4/D6 for the tangent dA (M x N, row-major).
+template <typename T>
+void small_jvp(const T* dA, const T* U, const T* S, const T* Vh, int M, int N, int ku, int kv,
+               const double* tol, T* dU, T* dS, T* dVh);
+
+}  // namespace svdjac

@@ -1,0 +1,195 @@
+// Fused per-matrix backward (DESIGN.md D5, D6) and JVP (D4, D6) for small matrices: the same
+// equations as svd_backward.cpp / svd_jvp.cpp, as scalar loops over stack arrays, with no
+// ATen call or allocation per matrix.
+#include <algorithm>
+#include <cmath>
+#include <limits>
+
+#include "small.h"
+
+namespace svdjac {
+
+template <typename T>
+void scalar_coupling(const T* S, int K, const double* tol, T* E, T* F, T* Sinv) {
+  const double eps = std::numeric_limits<T>::epsilon();
+  const double tau = tol ? *tol : (K > 0 ? 8.0 * K * eps * static_cast<double>(S[0]) : 0.0);
+  for (int k = 0; k < K; ++k) {
+    for (int l = 0; l < K; ++l) {
+      const T diff = S[l] - S[k], sum = S[l] + S[k];
+      E[k * K + l] = (k != l && std::abs(diff) > tau) ? T(1) / diff : T(0);
+      F[k * K + l] = (k != l && sum > tau) ? T(1) / sum : T(0);
+    }
+    Sinv[k] = S[k] > tau ? T(1) / S[k] : T(0);
+  }
+}
+
+namespace {
+constexpr int L = kSmallMax;
+}  // namespace
+
+template <typename T>
+void small_backward(const T* gU, const T* gS, const T* gVh, const T* U, const T* S, const T* Vh,
+                    int M, int N, int ku, int kv, const double* tol, T* gA) {
+  const int K = std::min(M, N);
+  T E[L * L], F[L * L], Sinv[L];
+  scalar_coupling(S, K, tol, E, F, Sinv);
+  // V[j][k] = Vh[k][j] for the first K rows
+  T gP[L][L] = {}, left[L][L] = {}, right[L][L] = {};
+  for (int k = 0; k < K; ++k) gP[k][k] = gS ? gS[k] : T(0);
+  if (gU) {
+    T JU[L][L];  // U_k^T gU_k
+    for (int k = 0; k < K; ++k)
+      for (int l = 0; l < K; ++l) {
+        T acc = T(0);
+        for (int i = 0; i < M; ++i) acc += U[i * ku + k] * gU[i * ku + l];
+        JU[k][l] = acc;
+      }
+    for (int k = 0; k < K; ++k)
+      for (int l = 0; l < K; ++l) gP[k][l] += T(0.5) * (JU[k][l] - JU[l][k]) * (E[k * K + l] + F[k * K + l]);
+    if (M > K) {
+      T perp[L][L] = {};  // gU_perp^T U_k (extra columns of full_matrices)
+      for (int c = K; c < ku; ++c)
+        for (int k = 0; k < K; ++k)
+          for (int r = 0; r < M; ++r) perp[c][k] += gU[r * ku + c] * U[r * ku + k];
+      for (int i = 0; i < M; ++i)
+        for (int k = 0; k < K; ++k) {
+          T t = gU[i * ku + k];  // (I - U U^T) gU  (D3), minus U_perp gU_perp^T U  (D6)
+          for (int l = 0; l < K; ++l) t -= U[i * ku + l] * JU[l][k];
+          for (int c = K; c < ku; ++c) t -= U[i * ku + c] * perp[c][k];
+          left[i][k] = t * Sinv[k];
+        }
+    }
+  }
+  if (gVh) {
+    T JV[L][L];  // V_k^T gV_k
+    for (int k = 0; k < K; ++k)
+      for (int l = 0; l < K; ++l) {
+        T acc = T(0);
+        for (int j = 0; j < N; ++j) acc += Vh[k * N + j] * gVh[l * N + j];
+        JV[k][l] = acc;
+      }
+    for (int k = 0; k < K; ++k)
+      for (int l = 0; l < K; ++l) gP[k][l] += T(0.5) * (JV[k][l] - JV[l][k]) * (E[k * K + l] - F[k * K + l]);
+    if (N > K) {
+      T perp[L][L] = {};  // gV_perp^T V_k
+      for (int c = K; c < kv; ++c)
+        for (int k = 0; k < K; ++k)
+          for (int s = 0; s < N; ++s) perp[c][k] += gVh[c * N + s] * Vh[k * N + s];
+      for (int j = 0; j < N; ++j)
+        for (int k = 0; k < K; ++k) {
+          T t = gVh[k * N + j];
+          for (int l = 0; l < K; ++l) t -= Vh[l * N + j] * JV[l][k];
+          for (int c = K; c < kv; ++c) t -= Vh[c * N + j] * perp[c][k];
+          right[j][k] = t * Sinv[k];
+        }
+    }
+  }
+  // gA = (U gP + left) V^T + U right^T
+  T head[L][L];
+  for (int i = 0; i < M; ++i)
+    for (int k = 0; k < K; ++k) {
+      T acc = left[i][k];
+      for (int l = 0; l < K; ++l) acc += U[i * ku + l] * gP[l][k];
+      head[i][k] = acc;
+    }
+  for (int i = 0; i < M; ++i)
+    for (int j = 0; j < N; ++j) {
+      T acc = T(0);
+      for (int k = 0; k < K; ++k) acc += head[i][k] * Vh[k * N + j] + U[i * ku + k] * right[j][k];
+      gA[i * N + j] = acc;
+    }
+}
+
+template <typename T>
+void small_jvp(const T* dA, const T* U, const T* S, const T* Vh, int M, int N, int ku, int kv,
+               const double* tol, T* dU, T* dS, T* dVh) {
+  const int K = std::min(M, N);
+  T E[L * L], F[L * L], Sinv[L];
+  scalar_coupling(S, K, tol, E, F, Sinv);
+  T dAV[L][L], dAtU[L][L], P[L][L];
+  for (int i = 0; i < M; ++i)
+    for (int k = 0; k < K; ++k) {
+      T acc = T(0);
+      for (int j = 0; j < N; ++j) acc += dA[i * N + j] * Vh[k * N + j];
+      dAV[i][k] = acc;
+    }
+  for (int j = 0; j < N; ++j)
+    for (int k = 0; k < K; ++k) {
+      T acc = T(0);
+      for (int i = 0; i < M; ++i) acc += dA[i * N + j] * U[i * ku + k];
+      dAtU[j][k] = acc;
+    }
+  for (int k = 0; k < K; ++k)
+    for (int l = 0; l < K; ++l) {
+      T acc = T(0);
+      for (int i = 0; i < M; ++i) acc += U[i * ku + k] * dAV[i][l];
+      P[k][l] = acc;  // P = U^T dA V
+    }
+  T omU[L][L], omV[L][L];
+  for (int k = 0; k < K; ++k) {
+    dS[k] = P[k][k];  // D1
+    for (int l = 0; l < K; ++l) {
+      const T sym = (P[k][l] + P[l][k]) * E[k * K + l], skew = (P[k][l] - P[l][k]) * F[k * K + l];
+      omU[k][l] = T(0.5) * (sym + skew);  // D2
+      omV[k][l] = T(0.5) * (sym - skew);
+    }
+  }
+  for (int i = 0; i < M; ++i)
+    for (int k = 0; k < K; ++k) {
+      T acc = T(0), proj = T(0);
+      for (int l = 0; l < K; ++l) {
+        acc += U[i * ku + l] * omU[l][k];
+        proj += U[i * ku + l] * P[l][k];
+      }
+      if (M > K) acc += (dAV[i][k] - proj) * Sinv[k];  // D3
+      dU[i * ku + k] = acc;
+    }
+  for (int j = 0; j < N; ++j)
+    for (int k = 0; k < K; ++k) {
+      T acc = T(0), proj = T(0);
+      for (int l = 0; l < K; ++l) {
+        acc += Vh[l * N + j] * omV[l][k];
+        proj += Vh[l * N + j] * P[k][l];
+      }
+      if (N > K) acc += (dAtU[j][k] - proj) * Sinv[k];
+      dVh[k * N + j] = acc;
+    }
+  for (int c = K; c < ku; ++c) {  // D6: dU_perp = -U S+ (U_perp^T dA V)^T
+    T w[L];
+    for (int k = 0; k < K; ++k) {
+      T acc = T(0);
+      for (int r = 0; r < M; ++r) acc += U[r * ku + c] * dAV[r][k];
+      w[k] = acc * Sinv[k];
+    }
+    for (int i = 0; i < M; ++i) {
+      T acc = T(0);
+      for (int k = 0; k < K; ++k) acc += U[i * ku + k] * w[k];
+      dU[i * ku + c] = -acc;
+    }
+  }
+  for (int c = K; c < kv; ++c) {  // D6: dV_perp = -V S+ (V_perp^T dA^T U)^T
+    T w[L];
+    for (int k = 0; k < K; ++k) {
+      T acc = T(0);
+      for (int s = 0; s < N; ++s) acc += Vh[c * N + s] * dAtU[s][k];
+      w[k] = acc * Sinv[k];
+    }
+    for (int j = 0; j < N; ++j) {
+      T acc = T(0);
+      for (int k = 0; k < K; ++k) acc += Vh[k * N + j] * w[k];
+      dVh[c * N + j] = -acc;
+    }
+  }
+}
+
+#define SVDJAC_INSTANTIATE(T)                                                                  \
+  template void scalar_coupling<T>(const T*, int, const double*, T*, T*, T*);                 \
+  template void small_backward<T>(const T*, const T*, const T*, const T*, const T*, const T*, \
+                                  int, int, int, int, const double*, T*);                     \
+  template void small_jvp<T>(const T*, const T*, const T*, const T*, int, int, int, int,      \
+                             const double*, T*, T*, T*);
+SVDJAC_INSTANTIATE(float)
+SVDJAC_INSTANTIATE(double)
+#undef SVDJAC_INSTANTIATE
+
+}  // namespace svdjac
