@@ -1,7 +1,7 @@
 // One-sided (Hestenes) Jacobi SVD for small matrices, and the sign convention.
 //
 // The columns g_p, g_q of G = A V are rotated until every pair is orthogonal to working
-// precision (|g_p . g_q| <= eps |g_p| |g_q|); then s_k = |g_k|, u_k = g_k / s_k, and V is the
+// precision (|g_p . g_q| <= M eps |g_p| |g_q|); then s_k = |g_k|, u_k = g_k / s_k, and V is the
 // product of the rotations. One-sided Jacobi never forms A^T A, so small singular values keep
 // their relative accuracy, and the relative orthogonality test makes U orthogonal to ~eps even
 // for tiny columns. A is scaled by a power of two so that its largest entry lies in [0.5, 1):
@@ -98,34 +98,33 @@ void load(Lanes<T>& x, const T* a, int64_t bs, int64_t rs, int64_t cs, int n, in
 // so its result does not depend on the other lanes.
 template <typename T>
 SVDJAC_LANES_HOT void rotate_until_orthogonal(Lanes<T>& x, int M, int N) {
-  constexpr T eps = std::numeric_limits<T>::epsilon();
-  T norm2[kSmallMax][W];  // squared column norms, updated through each rotation
-  for (int k = 0; k < N; ++k)
-    for (int w = 0; w < W; ++w) {
-      T acc = T(0);
-      for (int i = 0; i < M; ++i) acc += x.g[k][i][w] * x.g[k][i][w];
-      norm2[k][w] = acc;
-    }
+  // |g_p . g_q| <= M eps |g_p| |g_q| is the convergence test: the rounding error of the
+  // computed dot product is itself ~sqrt(M) eps |g_p| |g_q|, so a plain eps bound can be
+  // unreachable (columns of very different norms keep re-rotating and lose orthogonality).
+  const T tol = T(M) * std::numeric_limits<T>::epsilon();
   for (int sweep = 0; sweep < 40; ++sweep) {
     int rotations = 0;
     for (int p = 0; p < N - 1; ++p) {
       for (int q = p + 1; q < N; ++q) {
-        T c[W], s[W], tg[W];
+        T c[W], s[W];
         for (int w = 0; w < W; ++w) {
-          T gamma = T(0);
-          for (int i = 0; i < M; ++i) gamma += x.g[p][i][w] * x.g[q][i][w];
-          const T alpha = norm2[p][w], beta = norm2[q][w];
-          // rotate unless |gamma| <= eps |g_p| |g_q|
-          const bool rotate = gamma * gamma > eps * eps * alpha * beta;
+          // Norms are recomputed, not updated through the rotations: an update
+          // |g_q|^2 - t gamma cancels catastrophically when the column becomes tiny.
+          T alpha = T(0), beta = T(0), gamma = T(0);
+          for (int i = 0; i < M; ++i) {
+            alpha += x.g[p][i][w] * x.g[p][i][w];
+            beta += x.g[q][i][w] * x.g[q][i][w];
+            gamma += x.g[p][i][w] * x.g[q][i][w];
+          }
+          const bool rotate = gamma * gamma > tol * tol * alpha * beta;
           rotations += rotate;
           const T zeta = (beta - alpha) / (T(2) * (rotate ? gamma : T(1)));
-          const T t = std::abs(zeta) < T(1) / eps
+          const T t = std::abs(zeta) < T(1) / std::numeric_limits<T>::epsilon()
                           ? std::copysign(T(1), zeta) / (std::abs(zeta) + std::sqrt(T(1) + zeta * zeta))
                           : T(0.5) / zeta;
           const T tr = rotate ? t : T(0);
           c[w] = T(1) / std::sqrt(T(1) + tr * tr);
           s[w] = c[w] * tr;
-          tg[w] = tr * gamma;
         }
         for (int i = 0; i < M; ++i)
           for (int w = 0; w < W; ++w) {
@@ -139,10 +138,6 @@ SVDJAC_LANES_HOT void rotate_until_orthogonal(Lanes<T>& x, int M, int N) {
             x.v[p][j][w] = c[w] * a - s[w] * b;
             x.v[q][j][w] = s[w] * a + c[w] * b;
           }
-        for (int w = 0; w < W; ++w) {
-          norm2[p][w] -= tg[w];
-          norm2[q][w] += tg[w];
-        }
       }
     }
     if (rotations == 0) break;
