@@ -17,9 +17,10 @@ int64_t get_path();
 // SVDs of `count` M x N matrices (element (i, j) of matrix m at a[m * bs + i * rs + j * cs])
 // into contiguous row-major U (count, M, ku), S (count, K), Vh (count, kv, N), with
 // ku = M | K and kv = N | K for full_matrices true | false. Each matrix's result is
-// independent of the others in the call.
+// independent of the others in the call. Returns false if any entry is not finite (the
+// outputs are then meaningless, but computing them is safe).
 template <typename T>
-void small_svd(const T* a, int64_t bs, int64_t rs, int64_t cs, int64_t count, int M, int N,
+bool small_svd(const T* a, int64_t bs, int64_t rs, int64_t cs, int64_t count, int M, int N,
                bool full_matrices, T* U, T* S, T* Vh);
 
 // The sign convention of every svd path: column k < K of U has its first entry of largest

@@ -69,12 +69,14 @@ struct Lanes {
 // Loads up to W matrices (the rest of the lanes are zero) as G = A 2^-e, V = I. Entry (r, c)
 // of the tall matrix of lane w is a[w * bs + r * rs + c * cs].
 template <typename T>
-void load(Lanes<T>& x, const T* a, int64_t bs, int64_t rs, int64_t cs, int n, int M, int N) {
+bool load(Lanes<T>& x, const T* a, int64_t bs, int64_t rs, int64_t cs, int n, int M, int N) {
+  bool finite = true;
   for (int w = 0; w < W; ++w) {
     T amax = T(0);
     for (int k = 0; k < N; ++k)
       for (int i = 0; i < M; ++i) {
         const T value = w < n ? a[w * bs + i * rs + k * cs] : T(0);
+        finite = finite && std::isfinite(value);
         x.g[k][i][w] = value;
         amax = std::max(amax, std::abs(value));
       }
@@ -91,6 +93,7 @@ void load(Lanes<T>& x, const T* a, int64_t bs, int64_t rs, int64_t cs, int n, in
     for (int k = 0; k < N; ++k)
       for (int j = 0; j < N; ++j) x.v[k][j][w] = j == k ? T(1) : T(0);
   }
+  return finite;
 }
 
 // Cyclic one-sided Jacobi on all lanes until every pair of every lane is orthogonal to
@@ -205,8 +208,9 @@ void set_path(int64_t path) { g_path.store(path); }
 int64_t get_path() { return g_path.load(); }
 
 template <typename T>
-void small_svd(const T* a, int64_t bs, int64_t rs, int64_t cs, int64_t count, int M, int N,
+bool small_svd(const T* a, int64_t bs, int64_t rs, int64_t cs, int64_t count, int M, int N,
                bool full, T* U, T* S, T* Vh) {
+  bool finite = true;
   const int K = std::min(M, N), ku = full ? M : K, kv = full ? N : K;
   const bool wide = M < N;
   // A wide matrix is handled through A^T = U' S V'^T, i.e. A = V' S U'^T.
@@ -215,7 +219,7 @@ void small_svd(const T* a, int64_t bs, int64_t rs, int64_t cs, int64_t count, in
   Lanes<T> x;
   for (int64_t start = 0; start < count; start += W) {
     const int n = static_cast<int>(std::min<int64_t>(W, count - start));
-    load(x, a + start * bs, bs, trs, tcs, n, tm, tn);
+    finite = load(x, a + start * bs, bs, trs, tcs, n, tm, tn) && finite;
     rotate_until_orthogonal(x, tm, tn);
     for (int w = 0; w < n; ++w) {
       const int64_t m = start + w;
@@ -234,6 +238,7 @@ void small_svd(const T* a, int64_t bs, int64_t rs, int64_t cs, int64_t count, in
         for (int j = 0; j < N; ++j) vh[r * N + j] = Ut[j * kv + r];
     }
   }
+  return finite;
 }
 
 template <typename T>
@@ -251,8 +256,8 @@ void normalize_signs(T* U, T* Vh, int M, int N, int ku, int kv) {
   }
 }
 
-template void small_svd<float>(const float*, int64_t, int64_t, int64_t, int64_t, int, int, bool, float*, float*, float*);
-template void small_svd<double>(const double*, int64_t, int64_t, int64_t, int64_t, int, int, bool, double*, double*, double*);
+template bool small_svd<float>(const float*, int64_t, int64_t, int64_t, int64_t, int, int, bool, float*, float*, float*);
+template bool small_svd<double>(const double*, int64_t, int64_t, int64_t, int64_t, int, int, bool, double*, double*, double*);
 template void normalize_signs<float>(float*, float*, int, int, int, int);
 template void normalize_signs<double>(double*, double*, int, int, int, int);
 

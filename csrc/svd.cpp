@@ -1,4 +1,6 @@
 // Forward SVD through ATen/LAPACK, parallel over the batch.
+#include <atomic>
+
 #include "common.h"
 #include "ops.h"
 #include "small.h"
@@ -13,16 +15,18 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> svd(const at::Tensor& A_in, bool 
   const at::Tensor Af = flatten_batch(A, 2);
   const int64_t b = Af.size(0);
 
-  // Non-finite input would make LAPACK return garbage (or loop): refuse it,
-  // naming the first offending matrix.
-  if (Af.numel() > 0 && !at::isfinite(Af).all().item<bool>()) {
+  // Non-finite input would make LAPACK return garbage (or loop): refuse it, naming the
+  // first offending matrix. The fused kernel checks while it loads (no extra pass).
+  auto refuse_non_finite = [&] {
     const at::Tensor bad = at::isfinite(Af).logical_not().flatten(1).any(1);
     const int64_t first = bad.nonzero().select(1, 0)[0].item<int64_t>();
     TORCH_CHECK_VALUE(false, "svd(): argument 'A' contains non-finite values (NaN or Inf)",
                       batch.empty() ? std::string("")
                                     : " in the matrix at batch index " +
                                           batch_index_string(first, batch));
-  }
+  };
+  const bool small = M > 0 && N > 0 && use_small_path(M, N);
+  if (!small && Af.numel() > 0 && !at::isfinite(Af).all().item<bool>()) refuse_non_finite();
 
   const int64_t ku = full_matrices ? M : K, kv = full_matrices ? N : K;
   at::Tensor U = at::empty({b, M, ku}, A.options());
@@ -33,7 +37,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> svd(const at::Tensor& A_in, bool 
     U.copy_(at::eye(M, ku, A.options()).expand({b, M, ku}));
     Vh.copy_(at::eye(kv, N, A.options()).expand({b, kv, N}));
   } else {
-    const bool small = use_small_path(M, N);
+    std::atomic<bool> finite{true};
     AT_DISPATCH_FLOATING_TYPES(A.scalar_type(), "svd", [&] {
       const scalar_t* a = Af.const_data_ptr<scalar_t>();
       scalar_t* u = U.data_ptr<scalar_t>();
@@ -42,8 +46,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> svd(const at::Tensor& A_in, bool 
       const int64_t bs = Af.stride(0), rs = Af.stride(1), cs = Af.stride(2);
       for_each_chunk(b, 4 * M * N * K, [&](int64_t begin, int64_t end) {
         if (small) {
-          small_svd<scalar_t>(a + begin * bs, bs, rs, cs, end - begin, M, N, full_matrices,
-                              u + begin * M * ku, s + begin * K, vh + begin * kv * N);
+          if (!small_svd<scalar_t>(a + begin * bs, bs, rs, cs, end - begin, M, N, full_matrices,
+                                   u + begin * M * ku, s + begin * K, vh + begin * kv * N))
+            finite.store(false);
         } else {
           at::AutoDispatchBelowADInplaceOrView guard;
           auto [lu, ls, lvh] = at::linalg_svd(Af.narrow(0, begin, end - begin), full_matrices);
@@ -55,6 +60,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> svd(const at::Tensor& A_in, bool 
           normalize_signs<scalar_t>(u + m * M * ku, vh + m * kv * N, M, N, ku, kv);
       });
     });
+    if (!finite.load()) refuse_non_finite();
   }
   std::vector<int64_t> shape(batch.begin(), batch.end());
   auto with = [&](std::initializer_list<int64_t> core) {

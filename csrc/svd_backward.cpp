@@ -79,8 +79,8 @@ Tensor svd_backward(const std::optional<Tensor>& gU, const std::optional<Tensor>
   const Tensor Uf = flatten_batch(U.detach(), 2), Sf = flatten_batch(S.detach(), 1),
                Vhf = flatten_batch(Vh.detach(), 2);
   const int64_t b = Uf.size(0);
-  Tensor gA = at::zeros({b, M, N}, U.options());
-  if (K == 0 || !(gU || gS || gVh)) return gA.view(shape);
+  if (K == 0 || !(gU || gS || gVh)) return at::zeros({b, M, N}, U.options()).view(shape);
+  Tensor gA = at::empty({b, M, N}, U.options());  // every path writes all of it
 
   if (use_small_path(M, N)) {
     const int64_t ku = U.size(-1), kv = Vh.size(-2);

@@ -60,9 +60,11 @@ std::tuple<Tensor, Tensor, Tensor> svd_jvp(const Tensor& dA, const Tensor& U, co
   const Tensor dAf = flatten_batch(dA.detach(), 2), Uf = flatten_batch(U.detach(), 2),
                Sf = flatten_batch(S.detach(), 1), Vhf = flatten_batch(Vh.detach(), 2);
   const int64_t b = Uf.size(0);
-  Tensor dU = at::zeros(Uf.sizes(), U.options());
-  Tensor dS = at::zeros(Sf.sizes(), U.options());
-  Tensor dVh = at::zeros(Vhf.sizes(), U.options());
+  // Every path writes all of the tangents; K == 0 leaves nothing but empty or zero ones.
+  auto make = [&](const Tensor& like) {
+    return K > 0 ? at::empty(like.sizes(), U.options()) : at::zeros(like.sizes(), U.options());
+  };
+  Tensor dU = make(Uf), dS = make(Sf), dVh = make(Vhf);
   if (K > 0 && use_small_path(M, N)) {
     const int64_t ku = U.size(-1), kv = Vh.size(-2);
     const Tensor dAc = dAf.contiguous(), Uc = Uf.contiguous(), Sc = Sf.contiguous(),
