@@ -7,7 +7,7 @@ finite differences, and the cost of merely writing the output — measured in on
 
 Times are medians; "x" columns are (their time) / (svd_jacobian time), so > 1 means
 svd_jacobian is faster; "floor" is svd_jacobian / fill (1 = as fast as writing the answer).
-Peak memory is the growth of the peak RSS of a fresh process running one call.
+Peak memory is the growth of the peak RSS of a fresh process running one call (Linux).
 """
 import argparse
 import json
@@ -56,15 +56,19 @@ def make(shape, seed=0):
 
 
 def peak_memory(shape, method):
-    """Peak-RSS growth (bytes) of one call in a fresh process."""
+    """Peak-RSS growth (bytes) of one call in a fresh process (Linux: the peak is reset
+    through /proc/self/clear_refs just before the call)."""
     code = (
-        "import resource, torch, sys, json\n"
+        "import sys, json\n"
         "sys.path.insert(0, 'benchmarks')\n"
         "from bench_jacobian import methods, make\n"
         f"fn = methods(make({tuple(shape)!r}))[{method!r}]\n"
-        "before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+        "def status(key):\n"
+        "    return next(int(l.split()[1]) for l in open('/proc/self/status') if l.startswith(key))\n"
+        "open('/proc/self/clear_refs', 'w').write('5')\n"
+        "before = status('VmRSS:')\n"
         "fn()\n"
-        "print(json.dumps((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) * 1024))\n"
+        "print(json.dumps((status('VmHWM:') - before) * 1024))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])

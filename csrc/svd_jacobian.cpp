@@ -18,6 +18,7 @@
 
 #include "common.h"
 #include "ops.h"
+#include "small.h"
 
 namespace svdjac {
 namespace {
@@ -25,17 +26,20 @@ namespace {
 using at::Tensor;
 
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
-// The two hot loops get an AVX2/FMA clone chosen at load time; the default clone runs anywhere.
+// The drivers below get an AVX2/FMA clone chosen at load time (the default clone runs
+// anywhere); the loops they call are inlined into each clone.
 #define SVDJAC_HOT __attribute__((target_clones("avx2,fma", "default")))
+#define SVDJAC_INLINE inline __attribute__((always_inline))
 #else
 #define SVDJAC_HOT
+#define SVDJAC_INLINE inline
 #endif
 
 // out[r, c] = sum_m L[r, m] (w[m] - rho) R[m, c] + delta_rc rho, with L[r, m] at
 // L[r * l_row + m * l_col], R row-major (K, cols), w[m] at w[m * w_stride]. If symmetric
 // (L = R^T), only c >= r is computed and mirrored.
 template <typename scalar_t>
-SVDJAC_HOT void table(scalar_t* __restrict__ out, int64_t rows, const scalar_t* __restrict__ L,
+SVDJAC_INLINE void table(scalar_t* __restrict__ out, int64_t rows, const scalar_t* __restrict__ L,
                       int64_t l_row, int64_t l_col, const scalar_t* __restrict__ R, int64_t cols,
                       const scalar_t* __restrict__ w, int64_t w_stride, int64_t K, scalar_t rho,
                       bool symmetric) {
@@ -57,7 +61,7 @@ SVDJAC_HOT void table(scalar_t* __restrict__ out, int64_t rows, const scalar_t* 
 
 // o[i, j] = X[i * x_stride] V[j] + Ut[i] Y[j]: one M x N block of the answer.
 template <typename scalar_t>
-SVDJAC_HOT void block(scalar_t* __restrict__ o, const scalar_t* __restrict__ X, int64_t x_stride,
+SVDJAC_INLINE void block(scalar_t* __restrict__ o, const scalar_t* __restrict__ X, int64_t x_stride,
                       const scalar_t* __restrict__ Y, const scalar_t* __restrict__ V,
                       const scalar_t* __restrict__ Ut, int64_t M, int64_t N) {
   for (int64_t i = 0; i < M; ++i, o += N) {
@@ -78,11 +82,12 @@ struct Matrix {
   scalar_t* dVh;
 };
 
-template <typename scalar_t>
+// MC, NC: compile-time sizes (0: run-time), so that the 3 x 3 and 2 x 2 loops unroll.
+template <typename scalar_t, int MC = 0, int NC = 0>
 class JacobianKernel {
  public:
   JacobianKernel(int64_t M, int64_t N, int64_t K, std::optional<double> tol)
-      : M_(M), N_(N), K_(K), tol_(tol) {}
+      : M_(MC ? MC : M), N_(NC ? NC : N), K_(MC && NC ? std::min(MC, NC) : K), tol_(tol) {}
 
   // Scratch for one matrix: Ut (K, M), C+/2 and C-/2 (K, K), rho_u, rho_v (K), and the
   // tables X1 (K, M, M), Y1 (K, M, N), Y2 (K, N, N).
@@ -91,32 +96,29 @@ class JacobianKernel {
   }
 
   // Ut and the coupling of D2 with the tolerance of D8.
-  void prepare(const Matrix<scalar_t>& x, scalar_t* scratch) const {
-    const int64_t M = M_, N = N_, K = K_;
+  SVDJAC_INLINE void prepare(const Matrix<scalar_t>& x, scalar_t* scratch) const {
+    const int64_t M = MC ? MC : M_, N = NC ? NC : N_, K = MC && NC ? std::min(MC, NC) : K_;
     Layout p = layout(scratch);
     for (int64_t i = 0; i < M; ++i)
       for (int64_t m = 0; m < K; ++m) p.Ut[m * M + i] = x.U[i * K + m];
-    const double eps = std::numeric_limits<scalar_t>::epsilon();
-    const double tau = tol_.has_value() ? *tol_ : 8.0 * K * eps * static_cast<double>(x.S[0]);
-    for (int64_t m = 0; m < K; ++m) {
-      for (int64_t k = 0; k < K; ++k) {
-        const scalar_t diff = x.S[k] - x.S[m], sum = x.S[k] + x.S[m];
-        const scalar_t e = (m != k && std::abs(diff) > tau) ? scalar_t(1) / diff : scalar_t(0);
-        const scalar_t f = (m != k && sum > tau) ? scalar_t(1) / sum : scalar_t(0);
-        p.cp[m * K + k] = scalar_t(0.5) * (e + f);
-        p.cm[m * K + k] = scalar_t(0.5) * (e - f);
-      }
+    // E, F and S+ (D2, D3, D8), stored in place as C+/2, C-/2 and rho.
+    const double tol_value = tol_.value_or(0.0);
+    scalar_coupling(x.S, static_cast<int>(K), tol_ ? &tol_value : nullptr, p.cp, p.cm, p.rho_u);
+    for (int64_t i = 0; i < K * K; ++i) {
+      const scalar_t e = p.cp[i], f = p.cm[i];
+      p.cp[i] = scalar_t(0.5) * (e + f);
+      p.cm[i] = scalar_t(0.5) * (e - f);
     }
     for (int64_t k = 0; k < K; ++k) {
-      const scalar_t sinv = x.S[k] > tau ? scalar_t(1) / x.S[k] : scalar_t(0);
+      const scalar_t sinv = p.rho_u[k];
       p.rho_u[k] = M > K ? sinv : scalar_t(0);
       p.rho_v[k] = N > K ? sinv : scalar_t(0);
     }
   }
 
   // The tables X1, Y1, Y2 for k in [k0, k1) (after prepare).
-  void tables(const Matrix<scalar_t>& x, scalar_t* scratch, int64_t k0, int64_t k1) const {
-    const int64_t M = M_, N = N_, K = K_;
+  SVDJAC_INLINE void tables(const Matrix<scalar_t>& x, scalar_t* scratch, int64_t k0, int64_t k1) const {
+    const int64_t M = MC ? MC : M_, N = NC ? NC : N_, K = MC && NC ? std::min(MC, NC) : K_;
     Layout p = layout(scratch);
     for (int64_t k = k0; k < k1; ++k) {
       // U_am is U[a * K + m]; V_bm is Vh[m * N + b].
@@ -128,8 +130,8 @@ class JacobianKernel {
 
   // Fills output rows t in [t0, t1): t < M are rows a of dU, t >= M rows b = t - M of dVh;
   // t == M + N is dS.
-  void fill(const Matrix<scalar_t>& x, const scalar_t* scratch, int64_t t0, int64_t t1) const {
-    const int64_t M = M_, N = N_, K = K_;
+  SVDJAC_INLINE void fill(const Matrix<scalar_t>& x, const scalar_t* scratch, int64_t t0, int64_t t1) const {
+    const int64_t M = MC ? MC : M_, N = NC ? NC : N_, K = MC && NC ? std::min(MC, NC) : K_;
     Layout p = layout(const_cast<scalar_t*>(scratch));
     for (int64_t t = t0; t < t1; ++t) {
       if (t < M) {
@@ -173,6 +175,34 @@ class JacobianKernel {
   std::optional<double> tol_;
 };
 
+// Drivers (one AVX2 clone each): whole matrices [m0, m1) of a batch; the tables of one
+// matrix for k in [k0, k1); the output rows [t0, t1) of one matrix.
+template <typename scalar_t, typename Kernel>
+SVDJAC_HOT void jacobian_matrices(const Kernel& kernel, const scalar_t* U,
+                                  const scalar_t* S, const scalar_t* Vh, scalar_t* dU,
+                                  scalar_t* dS, scalar_t* dVh, int64_t M, int64_t N, int64_t K,
+                                  int64_t m0, int64_t m1, scalar_t* scratch) {
+  for (int64_t m = m0; m < m1; ++m) {
+    const Matrix<scalar_t> x{U + m * M * K,         S + m * K,         Vh + m * K * N,
+                             dU + m * M * K * M * N, dS + m * K * M * N, dVh + m * K * N * M * N};
+    kernel.prepare(x, scratch);
+    kernel.tables(x, scratch, 0, K);
+    kernel.fill(x, scratch, 0, kernel.rows());
+  }
+}
+
+template <typename scalar_t, typename Kernel>
+SVDJAC_HOT void jacobian_tables(const Kernel& kernel, const Matrix<scalar_t>& x,
+                                scalar_t* scratch, int64_t k0, int64_t k1) {
+  kernel.tables(x, scratch, k0, k1);
+}
+
+template <typename scalar_t, typename Kernel>
+SVDJAC_HOT void jacobian_fill(const Kernel& kernel, const Matrix<scalar_t>& x,
+                              const scalar_t* scratch, int64_t t0, int64_t t1) {
+  kernel.fill(x, scratch, t0, t1);
+}
+
 }  // namespace
 
 std::tuple<Tensor, Tensor, Tensor> svd_jacobian(const Tensor& U_in, const Tensor& S_in,
@@ -195,38 +225,38 @@ std::tuple<Tensor, Tensor, Tensor> svd_jacobian(const Tensor& U_in, const Tensor
 
   if (b > 0 && K > 0) {
     AT_DISPATCH_FLOATING_TYPES(U.scalar_type(), "svd_jacobian", [&] {
-      const JacobianKernel<scalar_t> kernel(M, N, K, tol);
-      auto matrix = [&](int64_t m) {
-        return Matrix<scalar_t>{U.const_data_ptr<scalar_t>() + m * M * K,
-                                S.const_data_ptr<scalar_t>() + m * K,
-                                Vh.const_data_ptr<scalar_t>() + m * K * N,
-                                dU.data_ptr<scalar_t>() + m * M * K * M * N,
-                                dS.data_ptr<scalar_t>() + m * K * M * N,
-                                dVh.data_ptr<scalar_t>() + m * K * N * M * N};
-      };
-      const int64_t work = K * M * N * (M + N + 1);  // outputs per matrix
-      if (b > 1) {
-        // Many matrices: one task per group of matrices, scratch allocated once per task.
-        for_each_chunk(b, work, [&](int64_t begin, int64_t end) {
+      const scalar_t *u = U.const_data_ptr<scalar_t>(), *sv = S.const_data_ptr<scalar_t>(),
+                     *vh = Vh.const_data_ptr<scalar_t>();
+      scalar_t *du = dU.data_ptr<scalar_t>(), *ds = dS.data_ptr<scalar_t>(),
+               *dvh = dVh.data_ptr<scalar_t>();
+      auto run = [&](const auto& kernel) {
+        const int64_t work = K * M * N * (M + N + 1);  // outputs per matrix
+        if (b > 1) {
+          // Many matrices: one task per group of matrices, scratch allocated once per task.
+          for_each_chunk(b, work, [&](int64_t begin, int64_t end) {
+            std::vector<scalar_t> scratch(kernel.scratch_size());
+            jacobian_matrices<scalar_t>(kernel, u, sv, vh, du, ds, dvh, M, N, K, begin, end,
+                                        scratch.data());
+          });
+        } else {
+          // One (large) matrix: tables parallel over k, then the fill parallel over rows.
           std::vector<scalar_t> scratch(kernel.scratch_size());
-          for (int64_t m = begin; m < end; ++m) {
-            const auto x = matrix(m);
-            kernel.prepare(x, scratch.data());
-            kernel.tables(x, scratch.data(), 0, K);
-            kernel.fill(x, scratch.data(), 0, kernel.rows());
-          }
-        });
+          const Matrix<scalar_t> x{u, sv, vh, du, ds, dvh};
+          kernel.prepare(x, scratch.data());
+          at::parallel_for(0, K, 1, [&](int64_t k0, int64_t k1) {
+            jacobian_tables<scalar_t>(kernel, x, scratch.data(), k0, k1);
+          });
+          at::parallel_for(0, kernel.rows(), 1, [&](int64_t t0, int64_t t1) {
+            jacobian_fill<scalar_t>(kernel, x, scratch.data(), t0, t1);
+          });
+        }
+      };
+      if (M == 3 && N == 3) {
+        run(JacobianKernel<scalar_t, 3, 3>(M, N, K, tol));
+      } else if (M == 2 && N == 2) {
+        run(JacobianKernel<scalar_t, 2, 2>(M, N, K, tol));
       } else {
-        // One (large) matrix: tables parallel over k, then the fill parallel over rows.
-        std::vector<scalar_t> scratch(kernel.scratch_size());
-        const auto x = matrix(0);
-        kernel.prepare(x, scratch.data());
-        at::parallel_for(0, K, 1, [&](int64_t k0, int64_t k1) {
-          kernel.tables(x, scratch.data(), k0, k1);
-        });
-        at::parallel_for(0, kernel.rows(), 1, [&](int64_t t0, int64_t t1) {
-          kernel.fill(x, scratch.data(), t0, t1);
-        });
+        run(JacobianKernel<scalar_t>(M, N, K, tol));
       }
     });
   }
