@@ -83,20 +83,32 @@ def main():
     parser.add_argument("--quick", action="store_true", help="only N <= 16 and a batch of 10^3")
     parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory column")
     parser.add_argument("--skip-fd-above", type=int, default=64, help="skip finite differences above this N")
+    parser.add_argument("--shapes", help="comma-separated shapes such as 32x32,100x3x3 (overrides the defaults)")
+    parser.add_argument("--row", action="store_true", help=argparse.SUPPRESS)  # one shape, no header
     args = parser.parse_args()
 
     if args.quick:
         shapes = [(3, 3), (8, 8), (16, 16), (12, 6), (6, 12), (1000, 3, 3)]
     else:
         shapes = [(3, 3), (8, 8), (16, 16), (32, 32), (64, 64), (48, 24), (24, 48), (10000, 3, 3)]
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, float64")
-    header = (
-        f"{'shape':>14} {'output':>9} {'svd_jacobian':>13} {'jacfwd':>13} {'x':>6} {'jacrev':>13} {'x':>6} "
-        f"{'finite_diff':>13} {'x':>6} {'fill':>13} {'floor':>6}"
-    )
-    if not args.no_memory:
-        header += f" {'peak MB (ours/jacfwd)':>22}"
-    print(header)
+    if args.shapes:
+        shapes = [tuple(int(d) for d in item.split("x")) for item in args.shapes.split(",")]
+    if not args.row:
+        print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, float64; each shape in a fresh process")
+        header = (
+            f"{'shape':>14} {'output':>9} {'svd_jacobian':>13} {'jacfwd':>13} {'x':>6} {'jacrev':>13} {'x':>6} "
+            f"{'finite_diff':>13} {'x':>6} {'fill':>13} {'floor':>6}"
+        )
+        if not args.no_memory:
+            header += f" {'peak MB (ours/jacfwd)':>22}"
+        print(header, flush=True)
+        # A fresh process per shape: the allocator state left by one shape (whether large
+        # outputs come back as fresh pages) otherwise changes the next shape's timings.
+        for shape in shapes:
+            cmd = [sys.executable, __file__, "--row", "--shapes", "x".join(map(str, shape)),
+                   "--skip-fd-above", str(args.skip_fd_above)] + (["--no-memory"] if args.no_memory else [])
+            subprocess.run(cmd, check=True)
+        return
     for shape in shapes:
         A = make(shape)
         ms = methods(A)
