@@ -1,0 +1,115 @@
+"""Fundamental matrix and epipoles with covariances: exactness, Monte-Carlo coverage (§3.2)."""
+import pytest
+import torch
+
+from torch_svdjac.geometry import (
+    add_noise,
+    epipoles_on_sphere_with_covariance,
+    epipoles_with_covariance,
+    fundamental_8point,
+    fundamental_with_covariance,
+    make_scene,
+)
+from torch_svdjac.geometry.epipolar import _null_vectors
+from torch_svdjac.uncertainty import coverage
+
+PAPER_EPIPOLES = ((526.0, 402.0), (458.123, 384.11))
+
+
+def scene(n_points=50, seed=0, **kw):
+    return make_scene(n_points=n_points, generator=torch.Generator().manual_seed(seed), **kw)
+
+
+class TestFundamental8Point:
+    @pytest.mark.parametrize("n_points", [8, 9, 30])
+    def test_noise_free_recovers_F(self, n_points):
+        s = scene(n_points)
+        F = fundamental_8point(s.points1[None], s.points2[None])
+        torch.testing.assert_close(F[0], s.F, atol=1e-9, rtol=0)
+
+    def test_batched_and_weighted(self):
+        scenes = [scene(20, seed) for seed in range(3)]
+        p1 = torch.stack([s.points1 for s in scenes])
+        p2 = torch.stack([s.points2 for s in scenes])
+        w = torch.rand(3, 20, generator=torch.Generator().manual_seed(0), dtype=torch.float64) + 0.5
+        F = fundamental_8point(p1, p2, w)
+        for Fb, s in zip(F, scenes):
+            torch.testing.assert_close(Fb, s.F, atol=1e-9, rtol=0)
+
+    def test_gradcheck(self):
+        s = scene(10)
+        p1 = add_noise(s.points1, 0.5, generator=torch.Generator().manual_seed(1))[None].requires_grad_()
+        p2 = s.points2[None].clone().requires_grad_()
+        w = torch.ones(1, 10, dtype=torch.float64, requires_grad=True)
+        assert torch.autograd.gradcheck(lambda a, b, w: fundamental_8point(a, b, w), (p1, p2, w))
+
+    def test_bad_input(self):
+        p = torch.zeros(1, 10, 2, dtype=torch.float64)
+        with pytest.raises(ValueError, match=r"'points1' must have shape \(B, N, 2\)"):
+            fundamental_8point(p[0], p[0])
+        with pytest.raises(ValueError, match="at least 8 correspondences"):
+            fundamental_8point(p[:, :7], p[:, :7])
+        with pytest.raises(ValueError, match="differ in shape"):
+            fundamental_8point(p, p[:, :9])
+        bad = torch.zeros(2, 10, 2, dtype=torch.float64)
+        bad[1, 3, 0] = float("nan")
+        with pytest.raises(ValueError, match="'points2' has non-finite values at batch index 1"):
+            fundamental_8point(torch.zeros_like(bad), bad)
+        with pytest.raises(ValueError, match="'weights'"):
+            fundamental_8point(p, p, torch.ones(1, 9))
+        with pytest.raises(TypeError, match="'points1'"):
+            fundamental_8point(p.long(), p)
+
+
+def monte_carlo(s, sigma, n, seed):
+    gen = torch.Generator().manual_seed(seed)
+    return fundamental_8point(add_noise(s.points1, sigma, n_samples=n, generator=gen),
+                              add_noise(s.points2, sigma, n_samples=n, generator=gen))
+
+
+@pytest.mark.parametrize("sigma", [0.1, 0.5, 1.0])
+def test_epipole_covariance_monte_carlo(sigma):
+    """Fraction of Monte-Carlo epipoles inside the analytical 75% ellipse (k = 1.665) and the
+    ratio of covariance traces, paper §3.2's setting (640 x 480, epipoles inside the image)."""
+    s = scene(50, epipoles=PAPER_EPIPOLES)
+    F, cov_F = fundamental_with_covariance(s.points1[None], s.points2[None], sigma=sigma)
+    ep = epipoles_with_covariance(F, cov_F)
+    Fs = monte_carlo(s, sigma, 600, seed=int(sigma * 10))
+    e1, e2 = zip(*[_null_vectors(f.flatten()) for f in Fs])
+    for est, mean_cov in ((torch.stack(e1), ep.cov_e1[0]), (torch.stack(e2), ep.cov_e2[0])):
+        px = est[:, :2] / est[:, 2:]
+        frac = coverage(px, px.mean(0), mean_cov, 0.75)
+        ratio = float(mean_cov.trace() / torch.cov(px.T).trace())
+        assert 0.65 <= frac <= 0.85, frac
+        assert 1 / 1.5 <= ratio <= 1.5, ratio
+
+
+@pytest.mark.parametrize("sigma", [0.1, 0.5, 1.0])
+def test_fundamental_covariance_monte_carlo(sigma):
+    """vec(F) in its gauge: 7 degrees of freedom; whitened by the diagonal (F's entries span
+    nine orders of magnitude in pixel coordinates)."""
+    s = scene(50, epipoles=PAPER_EPIPOLES)
+    F, cov_F = fundamental_with_covariance(s.points1[None], s.points2[None], sigma=sigma)
+    samples = monte_carlo(s, sigma, 600, seed=1 + int(sigma * 10)).flatten(1)
+    d = cov_F[0].diagonal().sqrt()
+    frac = coverage((samples - samples.mean(0)) / d, torch.zeros(9, dtype=F.dtype), cov_F[0] / d / d[:, None], 0.75, rank=7)
+    ratio = float(cov_F[0].trace() / torch.cov(samples.T).trace())
+    assert 0.65 <= frac <= 0.85, frac
+    assert 1 / 1.5 <= ratio <= 1.5, ratio
+
+
+def test_epipoles_at_infinity_on_the_sphere():
+    """Sideways motion (rectified stereo): the pixel epipole is at infinity, the unit-vector
+    form and its tangent-plane covariance are finite and match Monte-Carlo."""
+    s = scene(50, R=torch.eye(3, dtype=torch.float64), t=torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64))
+    sigma = 0.5
+    F, cov_F = fundamental_with_covariance(s.points1[None], s.points2[None], sigma=sigma)
+    sph = epipoles_on_sphere_with_covariance(F, cov_F)
+    assert bool(torch.isfinite(sph.cov_e1).all()) and bool(torch.isfinite(sph.cov_e2).all())
+    torch.testing.assert_close(sph.e1[0].abs(), torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64), atol=1e-9, rtol=0)
+    Fs = monte_carlo(s, sigma, 600, seed=7)
+    e1 = torch.stack([_null_vectors(f.flatten())[0] for f in Fs])
+    e1 = e1 * torch.sign((e1 * sph.e1[0]).sum(-1, keepdim=True))
+    tangent = e1 @ sph.basis1[0]  # first-order coordinates in the tangent plane
+    frac = coverage(tangent, tangent.mean(0), sph.cov_e1[0], 0.75)
+    assert 0.65 <= frac <= 0.85, frac

@@ -1,0 +1,253 @@
+"""The fundamental matrix and the epipoles with first-order covariances (paper §3.2, Eq. 10).
+
+Conventions as in kornia: points ``(B, N, 2)`` in pixels, ``x2ᵀ F x1 = 0``, ``F e1 = 0``,
+``Fᵀ e2 = 0``. Every SVD goes through :func:`torch_svdjac.svd`, so the whole estimator is
+differentiable and ``torch.func.jacrev`` gives its Jacobian with respect to the points.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple, Optional, Tuple
+
+import torch
+from torch import Tensor
+
+from ..linalg import svd
+
+__all__ = [
+    "Epipoles",
+    "SphereEpipoles",
+    "epipoles_on_sphere_with_covariance",
+    "epipoles_with_covariance",
+    "fundamental_8point",
+    "fundamental_with_covariance",
+    "normalize_fundamental",
+]
+
+
+def _check_points(points1, points2, weights, op: str) -> None:
+    for name, p in (("points1", points1), ("points2", points2)):
+        if not isinstance(p, Tensor) or not p.is_floating_point():
+            raise TypeError(f"{op}(): argument '{name}' must be a floating-point tensor")
+        if p.dim() != 3 or p.shape[-1] != 2:
+            raise ValueError(f"{op}(): argument '{name}' must have shape (B, N, 2), got {tuple(p.shape)}")
+    if points1.shape != points2.shape:
+        raise ValueError(
+            f"{op}(): arguments 'points1' {tuple(points1.shape)} and 'points2' {tuple(points2.shape)} differ in shape"
+        )
+    if points1.shape[1] < 8:
+        raise ValueError(f"{op}(): the 8-point algorithm needs at least 8 correspondences, got {points1.shape[1]}")
+    if weights is not None and weights.shape != points1.shape[:2]:
+        raise ValueError(f"{op}(): argument 'weights' must have shape (B, N) = {tuple(points1.shape[:2])}, got {tuple(weights.shape)}")
+    for name, p in (("points1", points1), ("points2", points2)):
+        bad = ~torch.isfinite(p).flatten(1).all(1)
+        if bool(bad.any()):
+            raise ValueError(f"{op}(): argument '{name}' has non-finite values at batch index {int(bad.nonzero()[0])}")
+
+
+def _normalizing_transform(points: Tensor) -> Tensor:
+    """Hartley's T (..., 3, 3): centroid to the origin, mean distance √2."""
+    centroid = points.mean(-2)
+    scale = 2.0**0.5 / (points - centroid.unsqueeze(-2)).norm(dim=-1).mean(-1)
+    T = torch.zeros((*points.shape[:-2], 3, 3), dtype=points.dtype, device=points.device)
+    T[..., 0, 0] = scale
+    T[..., 1, 1] = scale
+    T[..., 0, 2] = -scale * centroid[..., 0]
+    T[..., 1, 2] = -scale * centroid[..., 1]
+    T[..., 2, 2] = 1.0
+    return T
+
+
+def _homogeneous(points: Tensor) -> Tensor:
+    return torch.cat([points, torch.ones_like(points[..., :1])], -1)
+
+
+def normalize_fundamental(F: Tensor) -> Tensor:
+    """The gauge of every F here: ``||F||_F = 1`` and its entry of largest magnitude positive.
+
+    Example:
+        >>> normalize_fundamental(torch.tensor([[0.0, -4.0], [3.0, 0.0]]))
+        tensor([[-0.0000,  0.8000],
+                [-0.6000, -0.0000]])
+    """
+    F = F / F.flatten(-2).norm(dim=-1)[..., None, None]
+    flat = F.flatten(-2)
+    sign = torch.sign(torch.gather(flat, -1, flat.detach().abs().argmax(-1, keepdim=True)))
+    return F * sign[..., None]
+
+
+def fundamental_8point(points1: Tensor, points2: Tensor, weights: Optional[Tensor] = None) -> Tensor:
+    r"""The normalised (weighted) 8-point fundamental matrix (Hartley 1997), rank 2.
+
+    Hartley normalisation, the null vector of the (weighted) N×9 design matrix, the closest
+    rank-2 matrix (zeroing s_3), denormalisation, and the gauge ``||F||_F = 1`` with the entry
+    of largest magnitude positive.
+
+    Args:
+        points1, points2: ``(B, N, 2)`` pixel correspondences, N ≥ 8.
+        weights: optional ``(B, N)`` per-correspondence weights (e.g. from a network).
+
+    Returns:
+        ``F (B, 3, 3)`` with ``x2ᵀ F x1 ≈ 0``.
+
+    Example:
+        >>> from torch_svdjac.geometry.scenes import make_scene
+        >>> s = make_scene(n_points=12)
+        >>> F = fundamental_8point(s.points1[None], s.points2[None])
+        >>> bool(torch.allclose(F[0], s.F, atol=1e-9))
+        True
+    """
+    _check_points(points1, points2, weights, "fundamental_8point")
+    T1, T2 = _normalizing_transform(points1), _normalizing_transform(points2)
+    x1 = _homogeneous(points1) @ T1.mT
+    x2 = _homogeneous(points2) @ T2.mT
+    A = (x2.unsqueeze(-1) * x1.unsqueeze(-2)).flatten(-2)  # rows kron(x2, x1): x2ᵀ F x1 = A vec(F)
+    if weights is not None:
+        A = A * weights.unsqueeze(-1)
+    # N = 8 leaves the null vector outside the thin SVD: take it from the full V (DESIGN.md D6).
+    _, _, Vh = svd(A, full_matrices=A.shape[-2] < 9)
+    Fn = Vh[..., 8, :].reshape(*A.shape[:-2], 3, 3)
+    U, S, Vh3 = svd(Fn)
+    S2 = torch.cat([S[..., :2], torch.zeros_like(S[..., 2:])], -1)
+    Fn = (U * S2.unsqueeze(-2)) @ Vh3
+    return normalize_fundamental(T2.mT @ Fn @ T1)
+
+
+def fundamental_with_covariance(
+    points1: Tensor, points2: Tensor, *, sigma: float = 1.0, weights: Optional[Tensor] = None
+) -> Tuple[Tensor, Tensor]:
+    r"""``(F, Λ_F)``: the 8-point F and its covariance under isotropic pixel noise (paper Eq. 10).
+
+    ``Λ_F = σ² J Jᵀ`` with ``J = ∂vec(F)/∂(points1, points2)`` (9 × 4N) through the whole
+    pipeline — normalisation, both SVDs, rank-2 projection, denormalisation and gauge — by
+    ``torch.func.jacrev``. Weights are held fixed. ``Λ_F`` has rank 7: the scale gauge and the
+    rank-2 constraint remove two directions; use pseudo-inverses.
+
+    Args:
+        points1, points2: ``(B, N, 2)`` pixels; sigma: noise std in pixels; weights: ``(B, N)``.
+
+    Returns:
+        ``F (B, 3, 3)`` and ``cov_F (B, 9, 9)`` over the row-major ``vec(F)``.
+
+    Example:
+        >>> from torch_svdjac.geometry.scenes import make_scene
+        >>> s = make_scene(n_points=20)
+        >>> F, cov = fundamental_with_covariance(s.points1[None], s.points2[None], sigma=0.5)
+        >>> F.shape, cov.shape
+        (torch.Size([1, 3, 3]), torch.Size([1, 9, 9]))
+    """
+    _check_points(points1, points2, weights, "fundamental_with_covariance")
+    B, N, _ = points1.shape
+
+    def single(p1, p2, w):
+        def f(x):
+            return fundamental_8point(x[0][None], x[1][None], None if w is None else w[None])[0].flatten()
+
+        x = torch.stack([p1, p2])
+        J = torch.func.jacrev(f)(x).reshape(9, 4 * N)
+        return f(x).reshape(3, 3), sigma**2 * J @ J.mT
+
+    out = [single(points1[b], points2[b], None if weights is None else weights[b]) for b in range(B)]
+    return torch.stack([o[0] for o in out]), torch.stack([o[1] for o in out])
+
+
+class Epipoles(NamedTuple):
+    """Epipoles in pixels with their covariances: ``e1 (B, 2)`` (``F e1 = 0``), ``e2 (B, 2)``."""
+
+    e1: Tensor
+    cov_e1: Tensor  # (B, 2, 2)
+    e2: Tensor
+    cov_e2: Tensor  # (B, 2, 2)
+
+
+class SphereEpipoles(NamedTuple):
+    """Epipoles as unit 3-vectors ``(B, 3)`` with 2×2 covariances in the tangent planes spanned
+    by the columns of ``basis1``/``basis2`` ``(B, 3, 2)``: usable at or near infinity."""
+
+    e1: Tensor
+    cov_e1: Tensor
+    e2: Tensor
+    cov_e2: Tensor
+    basis1: Tensor
+    basis2: Tensor
+
+
+def _null_vectors(Fflat: Tensor) -> Tuple[Tensor, Tensor]:
+    U, _, Vh = svd(Fflat.reshape(3, 3))
+    return Vh[2], U[:, 2]
+
+
+def _check_F(F: Tensor, cov_F: Tensor, op: str) -> None:
+    if F.dim() != 3 or F.shape[-2:] != (3, 3):
+        raise ValueError(f"{op}(): argument 'F' must have shape (B, 3, 3), got {tuple(F.shape)}")
+    if cov_F.shape != (F.shape[0], 9, 9):
+        raise ValueError(f"{op}(): argument 'cov_F' must have shape (B, 9, 9), got {tuple(cov_F.shape)}")
+
+
+def epipoles_with_covariance(F: Tensor, cov_F: Tensor) -> Epipoles:
+    r"""Epipoles in pixels (third coordinate normalised to 1) and their covariances
+    ``Λ_e = J Λ_F Jᵀ`` (paper §3.2) with ``J`` through the SVD of F by ``torch.func.jacrev``.
+    Epipoles near infinity make these blow up: use :func:`epipoles_on_sphere_with_covariance`.
+
+    Example:
+        >>> from torch_svdjac.geometry.scenes import make_scene
+        >>> s = make_scene(n_points=20, epipoles=((526, 402), (458.123, 384.11)))
+        >>> F, cov = fundamental_with_covariance(s.points1[None], s.points2[None], sigma=0.5)
+        >>> ep = epipoles_with_covariance(F, cov)
+        >>> [round(v, 1) for v in ep.e1[0].tolist()], [round(v, 1) for v in ep.e2[0].tolist()]
+        ([526.0, 402.0], [458.1, 384.1])
+    """
+    _check_F(F, cov_F, "epipoles_with_covariance")
+
+    def pixels(Fflat):
+        e1, e2 = _null_vectors(Fflat)
+        return torch.cat([e1[:2] / e1[2], e2[:2] / e2[2]])
+
+    e, cov = [], []
+    for Fb, Cb in zip(F, cov_F):
+        J = torch.func.jacrev(pixels)(Fb.flatten())
+        e.append(pixels(Fb.flatten()))
+        cov.append(J @ Cb @ J.mT)
+    e, cov = torch.stack(e), torch.stack(cov)
+    return Epipoles(e[:, :2], cov[:, :2, :2], e[:, 2:], cov[:, 2:, 2:])
+
+
+def _tangent_basis(e: Tensor) -> Tensor:
+    """Two orthonormal columns (3, 2) orthogonal to unit e."""
+    Q, _ = torch.linalg.qr(torch.cat([e[:, None], torch.eye(3, dtype=e.dtype)], 1), mode="complete")
+    return Q[:, 1:3]
+
+
+def epipoles_on_sphere_with_covariance(F: Tensor, cov_F: Tensor) -> SphereEpipoles:
+    r"""Epipoles as unit vectors (sign: largest-magnitude coordinate positive) with 2×2
+    covariances in their tangent planes: finite for epipoles at infinity (rectified stereo,
+    sideways motion), where the pixel form is undefined.
+
+    Example:
+        >>> from torch_svdjac.geometry.scenes import make_scene
+        >>> s = make_scene(n_points=20, R=torch.eye(3, dtype=torch.float64), t=torch.tensor([1.0, 0, 0]).double())
+        >>> F, cov = fundamental_with_covariance(s.points1[None], s.points2[None], sigma=0.5)
+        >>> ep = epipoles_on_sphere_with_covariance(F, cov)
+        >>> [round(abs(v), 6) for v in ep.e1[0].tolist()]
+        [1.0, 0.0, 0.0]
+    """
+    _check_F(F, cov_F, "epipoles_on_sphere_with_covariance")
+
+    def unit(Fflat):
+        e1, e2 = _null_vectors(Fflat)
+        fix = lambda e: e * torch.sign(e[e.detach().abs().argmax()])  # noqa: E731
+        return torch.cat([fix(e1), fix(e2)])
+
+    out = {k: [] for k in ("e1", "c1", "e2", "c2", "b1", "b2")}
+    for Fb, Cb in zip(F, cov_F):
+        e = unit(Fb.flatten())
+        J = torch.func.jacrev(unit)(Fb.flatten())
+        C = J @ Cb @ J.mT
+        b1, b2 = _tangent_basis(e[:3]), _tangent_basis(e[3:])
+        out["e1"].append(e[:3])
+        out["e2"].append(e[3:])
+        out["b1"].append(b1)
+        out["b2"].append(b2)
+        out["c1"].append(b1.mT @ C[:3, :3] @ b1)
+        out["c2"].append(b2.mT @ C[3:, 3:] @ b2)
+    st = {k: torch.stack(v) for k, v in out.items()}
+    return SphereEpipoles(st["e1"], st["c1"], st["e2"], st["c2"], st["b1"], st["b2"])

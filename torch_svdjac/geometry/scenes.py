@@ -1,0 +1,129 @@
+"""Synthetic two-view scenes for tests, examples and experiments.
+
+Conventions (kornia's): camera 1 is [I | 0], camera 2 is [R | t] (a point X in camera-1
+coordinates is R X + t in camera 2), pixels x = K X / z, and F = K2⁻ᵀ [t]ₓ R K1⁻¹ so that
+x2ᵀ F x1 = 0. The epipoles are e1 = K1 (-Rᵀ t) (camera 2's centre seen by camera 1) and
+e2 = K2 t.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple, Optional, Sequence, Tuple
+
+import torch
+from torch import Tensor
+
+__all__ = ["TwoViewScene", "add_noise", "intrinsics", "make_scene", "skew"]
+
+
+class TwoViewScene(NamedTuple):
+    K1: Tensor  # (3, 3)
+    K2: Tensor  # (3, 3)
+    R: Tensor  # (3, 3) rotation camera 1 -> camera 2
+    t: Tensor  # (3,) unit translation
+    X: Tensor  # (N, 3) points in camera-1 coordinates
+    points1: Tensor  # (N, 2) noise-free pixels in image 1
+    points2: Tensor  # (N, 2) noise-free pixels in image 2
+    F: Tensor  # (3, 3) fundamental matrix in the gauge of normalize_fundamental
+    image_size: Tuple[int, int]  # (width, height)
+
+
+def skew(v: Tensor) -> Tensor:
+    """[v]ₓ (..., 3, 3) with [v]ₓ w = v × w for v (..., 3)."""
+    z = torch.zeros_like(v[..., 0])
+    return torch.stack(
+        [torch.stack([z, -v[..., 2], v[..., 1]], -1), torch.stack([v[..., 2], z, -v[..., 0]], -1),
+         torch.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+
+
+def intrinsics(focal: float, principal_point: Sequence[float], *, dtype=torch.float64) -> Tensor:
+    """K = [[f, 0, cx], [0, f, cy], [0, 0, 1]] (zero skew, unit aspect ratio)."""
+    cx, cy = principal_point
+    return torch.tensor([[focal, 0.0, cx], [0.0, focal, cy], [0.0, 0.0, 1.0]], dtype=dtype)
+
+
+def _rotation_between(a: Tensor, b: Tensor) -> Tensor:
+    """The smallest rotation taking unit vector a to unit vector b (Rodrigues)."""
+    v = torch.linalg.cross(a, b)
+    c = torch.dot(a, b)
+    s = v.norm()
+    if s < 1e-12:
+        return torch.eye(3, dtype=a.dtype) if c > 0 else -torch.eye(3, dtype=a.dtype) + 2 * torch.outer(a, a)
+    vx = skew(v)
+    return torch.eye(3, dtype=a.dtype) + vx + vx @ vx * ((1 - c) / s**2)
+
+
+def make_scene(
+    *,
+    n_points: int = 50,
+    image_size: Tuple[int, int] = (640, 480),
+    focal: float = 800.0,
+    epipoles: Optional[Tuple[Sequence[float], Sequence[float]]] = None,
+    R: Optional[Tensor] = None,
+    t: Optional[Tensor] = None,
+    depth: Tuple[float, float] = (4.0, 10.0),
+    generator: Optional[torch.Generator] = None,
+    dtype: torch.dtype = torch.float64,
+) -> TwoViewScene:
+    """A random scene whose points are in front of both cameras and inside both images.
+
+    Args:
+        epipoles: pixel positions ``(e1, e2)`` to place the epipoles at (forward motion, as in
+            the paper's §3.2: ``((526, 402), (458.123, 384.11))``); the pose is derived from them.
+        R, t: the pose instead (``t`` is normalised). Default: a random small rotation and a
+            random sideways-and-forward translation.
+        depth: range of the points' depth in camera 1 (the baseline is 1).
+
+    Example:
+        >>> s = make_scene(n_points=20, generator=torch.Generator().manual_seed(0))
+        >>> s.points1.shape, s.F.shape
+        (torch.Size([20, 2]), torch.Size([3, 3]))
+    """
+    if n_points < 1:
+        raise ValueError(f"make_scene(): argument 'n_points' must be positive, got {n_points}")
+    gen = generator if generator is not None else torch.Generator().manual_seed(0)
+    width, height = image_size
+    K = intrinsics(focal, (width / 2.0, height / 2.0), dtype=dtype)
+    Kinv = torch.linalg.inv(K)
+    if epipoles is not None:
+        e1, e2 = (torch.tensor([float(e[0]), float(e[1]), 1.0], dtype=dtype) for e in epipoles)
+        t = Kinv @ e2
+        t = t / t.norm()  # forward motion: e2 = K t
+        d1 = Kinv @ e1
+        R = _rotation_between(d1 / d1.norm(), t)  # R d1 ∥ t  <=>  e1 ~ K Rᵀ t
+    else:
+        if R is None:
+            w = 0.1 * torch.randn(3, generator=gen, dtype=dtype)
+            R = torch.linalg.matrix_exp(skew(w))
+        if t is None:
+            t = torch.randn(3, generator=gen, dtype=dtype)
+            t[2] = t[2].abs() * 0.3
+        t = t / t.norm()
+    X = []
+    while sum(len(x) for x in X) < n_points:
+        z = torch.empty(4 * n_points, dtype=dtype).uniform_(*depth, generator=gen)
+        uv = torch.stack(
+            [torch.empty(4 * n_points, dtype=dtype).uniform_(0, width, generator=gen),
+             torch.empty(4 * n_points, dtype=dtype).uniform_(0, height, generator=gen),
+             torch.ones(4 * n_points, dtype=dtype)], -1)
+        Xc = (uv @ Kinv.T) * z[:, None]
+        X2 = Xc @ R.T + t
+        p2 = X2 @ K.T
+        p2 = p2[:, :2] / p2[:, 2:]
+        ok = (X2[:, 2] > 0.1) & (p2[:, 0] >= 0) & (p2[:, 0] < width) & (p2[:, 1] >= 0) & (p2[:, 1] < height)
+        X.append(Xc[ok])
+    X = torch.cat(X)[:n_points]
+    p1, p2 = X @ K.T, (X @ R.T + t) @ K.T
+    from .epipolar import normalize_fundamental  # the gauge every estimate here uses
+
+    F = normalize_fundamental(Kinv.T @ skew(t) @ R @ Kinv)
+    return TwoViewScene(K, K.clone(), R, t, X, p1[:, :2] / p1[:, 2:], p2[:, :2] / p2[:, 2:], F, (width, height))
+
+
+def add_noise(points: Tensor, sigma: float, *, n_samples: Optional[int] = None,
+              generator: Optional[torch.Generator] = None) -> Tensor:
+    """``points`` plus isotropic Gaussian pixel noise of std ``sigma``; with ``n_samples``, a
+    leading dim of that many independent draws."""
+    shape = points.shape if n_samples is None else (n_samples, *points.shape)
+    return points + sigma * torch.randn(shape, generator=generator, dtype=points.dtype)
+
+
