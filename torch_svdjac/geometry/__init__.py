@@ -8,17 +8,22 @@ from .epipolar import (
     fundamental_with_covariance,
     normalize_fundamental,
 )
+from .pose import RelativePose, essential_from_fundamental_with_covariance, motion_with_covariance, relative_pose
 from .scenes import TwoViewScene, add_noise, make_scene
 
 __all__ = [
     "Epipoles",
+    "RelativePose",
     "SphereEpipoles",
     "TwoViewScene",
     "add_noise",
     "epipoles_on_sphere_with_covariance",
     "epipoles_with_covariance",
+    "essential_from_fundamental_with_covariance",
     "fundamental_8point",
     "fundamental_with_covariance",
     "make_scene",
+    "motion_with_covariance",
     "normalize_fundamental",
+    "relative_pose",
 ]

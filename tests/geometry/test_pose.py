@@ -1,0 +1,98 @@
+"""Essential matrix and relative pose with covariances (paper §3.3): exactness, finite
+gradients at exact essential matrices, Monte-Carlo coverage of t (sphere) and R (rotation vector)."""
+import pytest
+import torch
+
+import torch_svdjac
+from torch_svdjac.geometry import (
+    add_noise,
+    essential_from_fundamental_with_covariance,
+    fundamental_8point,
+    fundamental_with_covariance,
+    make_scene,
+    motion_with_covariance,
+    relative_pose,
+)
+from torch_svdjac.geometry import pose as pose_module
+from torch_svdjac.uncertainty import coverage
+from helpers import torch_svd
+
+
+def scene(seed=0, **kw):
+    return make_scene(n_points=40, generator=torch.Generator().manual_seed(seed), **kw)
+
+
+def estimate(s, p1, p2, sigma=1.0):
+    F, cov_F = fundamental_with_covariance(p1[None], p2[None], sigma=sigma)
+    E, cov_E = essential_from_fundamental_with_covariance(F, cov_F, s.K1, s.K2)
+    return E, cov_E, motion_with_covariance(E, cov_E, p1[None], p2[None], s.K1, s.K2)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_noise_free_pose(seed):
+    s = scene(seed)
+    E, _, pose = estimate(s, s.points1, s.points2)
+    torch.testing.assert_close(torch.linalg.svdvals(E[0]), torch.tensor([1.0, 1.0, 0.0], dtype=E.dtype), atol=1e-9, rtol=0)
+    torch.testing.assert_close(pose.R[0], s.R, atol=1e-8, rtol=0)
+    torch.testing.assert_close(pose.t[0], s.t, atol=1e-8, rtol=0)
+    assert bool(torch.isfinite(pose.cov_R).all()) and bool(torch.isfinite(pose.cov_t).all())
+
+
+def pipeline(s):
+    def fn(p1, p2):
+        F = fundamental_8point(p1[None], p2[None])
+        R, t = relative_pose(s.K2.T @ F @ s.K1, p1[None], p2[None], s.K1, s.K2)
+        return R, t
+
+    return fn
+
+
+def test_gradcheck_at_exact_essential():
+    """Noise-free points: E is exactly essential (s_1 = s_2); gradients of (R, t) with respect
+    to the points are finite and pass gradcheck."""
+    s = scene(1)
+    p1, p2 = s.points1[:12].clone().requires_grad_(), s.points2[:12].clone().requires_grad_()
+    assert torch.autograd.gradcheck(pipeline(s), (p1, p2))
+
+
+def test_torch_svd_gives_nan_where_we_do_not(monkeypatch):
+    """The same pipeline with torch.linalg.svd: inf/NaN (or wrong) gradients at the exact essential matrix."""
+    c, si = torch.cos(torch.tensor(0.5, dtype=torch.float64)), torch.sin(torch.tensor(0.5, dtype=torch.float64))
+    R = torch.tensor([[1.0, 0, 0], [0, c, -si], [0, si, c]], dtype=torch.float64)
+    E = (torch_svdjac.geometry.scenes.skew(torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)) @ R).flatten().requires_grad_()
+    (ours,) = torch.autograd.grad(pose_module._pose(E, False, 1.0).sum(), E)
+    monkeypatch.setattr(pose_module, "svd", lambda A: torch_svd(A))
+    (theirs,) = torch.autograd.grad(pose_module._pose(E, False, 1.0).sum(), E)
+    assert bool(torch.isfinite(ours).all())
+    assert not bool(torch.isfinite(theirs).all())
+
+
+def monte_carlo_pose(s, sigma, n, seed):
+    gen = torch.Generator().manual_seed(seed)
+    p1 = add_noise(s.points1, sigma, n_samples=n, generator=gen)
+    p2 = add_noise(s.points2, sigma, n_samples=n, generator=gen)
+    F = fundamental_8point(p1, p2)
+    return relative_pose(s.K2.T @ F @ s.K1, p1, p2, s.K1, s.K2)
+
+
+@pytest.mark.parametrize("sigma", [0.1, 0.5, 1.0])
+def test_pose_covariance_monte_carlo(sigma):
+    s = scene(3)
+    _, _, pose = estimate(s, s.points1, s.points2, sigma=sigma)
+    Rs, ts = monte_carlo_pose(s, sigma, 400, seed=int(10 * sigma))
+    # t on the unit sphere: rank-2 covariance, 2 dof
+    frac_t = coverage(ts, ts.mean(0), pose.cov_t[0], 0.75)
+    ratio_t = float(pose.cov_t[0].trace() / torch.cov(ts.T).trace())
+    # R as a rotation vector about the mean: δω = vee(δR Rᵀ)
+    Rm = pose.R[0]
+    D = Rs @ Rm.T
+    omega = torch.stack([D[:, 2, 1] - D[:, 1, 2], D[:, 0, 2] - D[:, 2, 0], D[:, 1, 0] - D[:, 0, 1]], -1) / 2
+    # L: vec(δR) -> vee(skew(δR Rᵀ)), one column per entry of R
+    basis = torch.eye(9, dtype=Rm.dtype).reshape(9, 3, 3)
+    dD = basis @ Rm.T
+    L = (torch.stack([dD[:, 2, 1] - dD[:, 1, 2], dD[:, 0, 2] - dD[:, 2, 0], dD[:, 1, 0] - dD[:, 0, 1]], -1) / 2).T
+    cov_w = L @ pose.cov_R[0] @ L.T
+    frac_R = coverage(omega, omega.mean(0), cov_w, 0.75)
+    ratio_R = float(cov_w.trace() / torch.cov(omega.T).trace())
+    assert 0.65 <= frac_t <= 0.85 and 1 / 1.5 <= ratio_t <= 1.5, (frac_t, ratio_t)
+    assert 0.65 <= frac_R <= 0.85 and 1 / 1.5 <= ratio_R <= 1.5, (frac_R, ratio_R)

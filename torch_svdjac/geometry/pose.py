@@ -1,0 +1,180 @@
+"""Essential matrix and relative pose (R, t) with first-order covariances (paper §3.3).
+
+E = K2ᵀ F K1 = [t]ₓ R (kornia's convention): t = ±U[:, 2] and R = U W Vᵀ or U Wᵀ Vᵀ of the
+SVD of E with det(U) = det(V) = +1, the candidate chosen by cheirality. E has s_1 = s_2, where
+torch.linalg.svd's derivatives are inf/NaN; through :func:`torch_svdjac.svd` they are exact
+for R and t (both are invariant to rotations inside the repeated pair).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple, Tuple
+
+import torch
+from torch import Tensor
+
+from ..linalg import svd
+from .epipolar import _check_F, normalize_fundamental
+
+__all__ = ["RelativePose", "essential_from_fundamental_with_covariance", "motion_with_covariance", "relative_pose"]
+
+_W = ((0.0, -1.0, 0.0), (1.0, 0.0, 0.0), (0.0, 0.0, 1.0))
+
+
+class RelativePose(NamedTuple):
+    """``R (B, 3, 3)``, unit ``t (B, 3)`` (camera 2 = [R | t]) and covariances of the row-major
+    ``vec(R)`` ``(B, 9, 9)`` and of ``t`` ``(B, 3, 3)`` (rank 2: t lives on the unit sphere)."""
+
+    R: Tensor
+    t: Tensor
+    cov_R: Tensor
+    cov_t: Tensor
+
+
+def _essential(Fflat: Tensor, K1: Tensor, K2: Tensor) -> Tensor:
+    # scale gauge: s_1 = s_2 = 1, i.e. ||E||_F = √2, largest entry positive
+    return (2.0**0.5) * normalize_fundamental(K2.mT @ Fflat.reshape(3, 3) @ K1).flatten()
+
+
+def essential_from_fundamental_with_covariance(F: Tensor, cov_F: Tensor, K1: Tensor, K2: Tensor) -> Tuple[Tensor, Tensor]:
+    r"""``E = K2ᵀ F K1`` in the gauge ``||E||_F = √2`` (largest entry positive) and
+    ``Λ_E = J Λ_F Jᵀ`` (Eq. 10).
+
+    Args:
+        F: ``(B, 3, 3)``; cov_F: ``(B, 9, 9)``; K1, K2: ``(B, 3, 3)`` or ``(3, 3)`` intrinsics.
+
+    Returns:
+        ``E (B, 3, 3)`` and ``cov_E (B, 9, 9)``.
+
+    Example:
+        >>> from torch_svdjac.geometry import make_scene, fundamental_with_covariance
+        >>> s = make_scene(n_points=20)
+        >>> F, cov = fundamental_with_covariance(s.points1[None], s.points2[None], sigma=0.5)
+        >>> E, cov_E = essential_from_fundamental_with_covariance(F, cov, s.K1, s.K2)
+        >>> [round(v, 6) for v in torch.linalg.svdvals(E[0]).tolist()]
+        [1.0, 1.0, 0.0]
+    """
+    _check_F(F, cov_F, "essential_from_fundamental_with_covariance")
+    K1, K2 = (K.expand(F.shape[0], 3, 3) for K in (K1, K2))
+    E, cov = [], []
+    for Fb, Cb, k1, k2 in zip(F, cov_F, K1, K2):
+        J = torch.func.jacrev(_essential)(Fb.flatten(), k1, k2)
+        E.append(_essential(Fb.flatten(), k1, k2).reshape(3, 3))
+        cov.append(J @ Cb @ J.mT)
+    return torch.stack(E), torch.stack(cov)
+
+
+def _pose(Eflat: Tensor, transpose_w: bool, t_sign: float) -> Tensor:
+    """(vec R, t) on one branch of the decomposition of E (the branch fixed, so smooth)."""
+    U, _, Vh = svd(Eflat.reshape(3, 3))
+    one = U.new_ones(())
+    U = U * torch.stack([one, one, torch.sign(torch.det(U.detach()))])
+    V = Vh.mT * torch.stack([one, one, torch.sign(torch.det(Vh.detach()))])
+    W = torch.tensor(_W, dtype=U.dtype, device=U.device)
+    R = U @ (W.mT if transpose_w else W) @ V.mT
+    return torch.cat([R.flatten(), t_sign * U[:, 2]])
+
+
+def _depths(R: Tensor, t: Tensor, x1: Tensor, x2: Tensor) -> Tuple[Tensor, Tensor]:
+    """Depths of the midpoint triangulation of normalised rays x1, x2 (N, 3) in both cameras."""
+    # z1 x1 and z2 x2 with z2 x2 = R (z1 x1) + t: least squares in (z1, z2)
+    a = x1 @ R.mT  # R x1
+    A = torch.stack([a, -x2], -1)  # (N, 3, 2)
+    z = torch.linalg.lstsq(A, -t.expand(x1.shape[0], 3).unsqueeze(-1)).solution.squeeze(-1)
+    return z[:, 0], z[:, 1]
+
+
+def _rays(points: Tensor, K: Tensor) -> Tensor:
+    return torch.cat([points, torch.ones_like(points[:, :1])], -1) @ torch.linalg.inv(K).mT
+
+
+def _branch(Eflat: Tensor, x1: Tensor, x2: Tensor) -> Tuple[bool, float]:
+    """The candidate (U Wᵀ Vᵀ or U W Vᵀ, ±U[:, 2]) with most points in front of both cameras.
+
+    Which of U W Vᵀ and U Wᵀ Vᵀ is the right rotation depends on the basis the SVD picked for
+    the repeated pair (a reflection there swaps them), so the choice is made again for every E.
+    """
+    best, best_count = (False, 1.0), -1
+    with torch.no_grad():
+        for transpose_w in (False, True):
+            for t_sign in (1.0, -1.0):
+                y = _pose(Eflat.detach(), transpose_w, t_sign)
+                z1, z2 = _depths(y[:9].reshape(3, 3), y[9:], x1, x2)
+                count = int(((z1 > 0) & (z2 > 0)).sum())
+                if count > best_count:
+                    best, best_count = (transpose_w, t_sign), count
+    return best
+
+
+def relative_pose(E: Tensor, points1: Tensor, points2: Tensor, K1: Tensor, K2: Tensor) -> Tuple[Tensor, Tensor]:
+    r"""``(R (B, 3, 3), t (B, 3))`` from essential matrices ``(B, 3, 3)``, chosen by cheirality
+    on the correspondences ``(B, N, 2)``; differentiable (the choice itself is discrete) and
+    finite at exact essential matrices.
+
+    Example:
+        >>> from torch_svdjac.geometry import make_scene, fundamental_8point
+        >>> s = make_scene(n_points=20)
+        >>> F = fundamental_8point(s.points1[None], s.points2[None])
+        >>> E = s.K2.T @ F @ s.K1
+        >>> R, t = relative_pose(E, s.points1[None], s.points2[None], s.K1, s.K2)
+        >>> bool(torch.allclose(R[0], s.R, atol=1e-8)), bool(torch.allclose(t[0], s.t, atol=1e-8))
+        (True, True)
+    """
+    _check_pose_inputs(E, points1, points2, "relative_pose")
+    K1, K2 = (K.expand(E.shape[0], 3, 3) for K in (K1, K2))
+    ys = []
+    for Eb, p1, p2, k1, k2 in zip(E, points1, points2, K1, K2):
+        Eflat = (2.0**0.5) * Eb.flatten() / Eb.flatten().norm()
+        ys.append(_pose(Eflat, *_branch(Eflat, _rays(p1, k1), _rays(p2, k2))))
+    y = torch.stack(ys)
+    return y[:, :9].reshape(-1, 3, 3), y[:, 9:]
+
+
+def _check_pose_inputs(E, points1, points2, op):
+    if E.dim() != 3 or E.shape[-2:] != (3, 3):
+        raise ValueError(f"{op}(): argument 'E' must have shape (B, 3, 3), got {tuple(E.shape)}")
+    if points1.dim() != 3 or points1.shape != points2.shape or points1.shape[0] != E.shape[0] or points1.shape[-1] != 2:
+        raise ValueError(
+            f"{op}(): 'points1' and 'points2' must both have shape (B, N, 2) with B = {E.shape[0]}, "
+            f"got {tuple(points1.shape)} and {tuple(points2.shape)}"
+        )
+
+
+def motion_with_covariance(E: Tensor, cov_E: Tensor, points1: Tensor, points2: Tensor, K1: Tensor, K2: Tensor) -> RelativePose:
+    r"""Relative pose from an essential matrix, with first-order covariances (paper §3.3).
+
+    The four candidates (U W Vᵀ or U Wᵀ Vᵀ, ±U[:, 2]) are scored by cheirality — the number of
+    correspondences triangulated in front of both cameras — and the covariances propagate
+    ``Λ_E`` through the SVD along the chosen candidate. Finite at exact essential matrices.
+    ``E`` is expected in the gauge of :func:`essential_from_fundamental_with_covariance`.
+
+    Args:
+        E: ``(B, 3, 3)``; cov_E: ``(B, 9, 9)``; points1, points2: ``(B, N, 2)`` pixels;
+        K1, K2: ``(B, 3, 3)`` or ``(3, 3)``.
+
+    Returns:
+        :class:`RelativePose` ``(R, t, cov_R, cov_t)``.
+
+    Example:
+        >>> from torch_svdjac.geometry import make_scene, fundamental_with_covariance
+        >>> s = make_scene(n_points=20)
+        >>> F, cov = fundamental_with_covariance(s.points1[None], s.points2[None], sigma=0.5)
+        >>> E, cov_E = essential_from_fundamental_with_covariance(F, cov, s.K1, s.K2)
+        >>> pose = motion_with_covariance(E, cov_E, s.points1[None], s.points2[None], s.K1, s.K2)
+        >>> bool(torch.allclose(pose.R[0], s.R, atol=1e-8)), bool(torch.allclose(pose.t[0], s.t, atol=1e-8))
+        (True, True)
+    """
+    _check_F(E, cov_E, "motion_with_covariance")
+    _check_pose_inputs(E, points1, points2, "motion_with_covariance")
+    K1, K2 = (K.expand(E.shape[0], 3, 3) for K in (K1, K2))
+    out = {k: [] for k in ("R", "t", "cR", "ct")}
+    for Eb, Cb, p1, p2, k1, k2 in zip(E, cov_E, points1, points2, K1, K2):
+        branch = _branch(Eb.flatten(), _rays(p1, k1), _rays(p2, k2))
+        y = _pose(Eb.flatten(), *branch)
+        J = torch.func.jacrev(_pose)(Eb.flatten(), *branch)
+        C = J @ Cb @ J.mT
+        out["R"].append(y[:9].reshape(3, 3))
+        out["t"].append(y[9:])
+        out["cR"].append(C[:9, :9])
+        out["ct"].append(C[9:, 9:])
+    st = {k: torch.stack(v) for k, v in out.items()}
+    return RelativePose(st["R"], st["t"], st["cR"], st["ct"])
