@@ -8,6 +8,7 @@ from .epipolar import (
     fundamental_with_covariance,
     normalize_fundamental,
 )
+from .kruppa import kruppa_residuals, self_calibrate
 from .pose import RelativePose, essential_from_fundamental_with_covariance, motion_with_covariance, relative_pose
 from .scenes import TwoViewScene, add_noise, make_scene
 
@@ -22,8 +23,10 @@ __all__ = [
     "essential_from_fundamental_with_covariance",
     "fundamental_8point",
     "fundamental_with_covariance",
+    "kruppa_residuals",
     "make_scene",
     "motion_with_covariance",
     "normalize_fundamental",
     "relative_pose",
+    "self_calibrate",
 ]

@@ -1,0 +1,137 @@
+"""Camera self-calibration from the simplified Kruppa equations, weighted by their variances
+(paper §3.1, Eq. 12; Hartley 1997, Lourakis & Deriche).
+
+With F = U diag(r, s, 0) Vᵀ and ω = A Aᵀ for the (common) intrinsic matrix A,
+
+    ρ1 = r² v1ᵀωv1 / (u2ᵀωu2),   ρ2 = r s v1ᵀωv2 / (−u1ᵀωu2),   ρ3 = s² v2ᵀωv2 / (u1ᵀωu1)
+
+are equal; the residuals are their differences (ρ1 − ρ2, ρ2 − ρ3, ρ1 − ρ3). The SVD of F goes
+through :func:`torch_svdjac.svd`, so ∂ρ/∂F — the paper's use of its Jacobian — comes from
+``torch.func.jacrev`` and gives each residual's variance from Λ_F (Eq. 10).
+"""
+from __future__ import annotations
+
+from typing import Optional, Tuple
+
+import torch
+from torch import Tensor
+
+from ..linalg import svd
+
+__all__ = ["kruppa_residuals", "self_calibrate"]
+
+
+def _intrinsics(theta: Tensor, scale: float) -> Tensor:
+    """A (3, 3) from theta = (fx, fy, cx, cy) / scale (zero skew)."""
+    fx, fy, cx, cy = (theta * scale).unbind(-1)
+    z, o = torch.zeros_like(fx), torch.ones_like(fx)
+    return torch.stack([torch.stack([fx, z, cx], -1), torch.stack([z, fy, cy], -1), torch.stack([z, z, o], -1)], -2)
+
+
+def _residuals_one(Fflat: Tensor, A: Tensor) -> Tensor:
+    U, S, Vh = svd(Fflat.reshape(3, 3) / Fflat.norm())
+    w = A @ A.mT
+    u1, u2, v1, v2 = U[:, 0], U[:, 1], Vh[0], Vh[1]
+    r, s = S[0], S[1]
+    rho1 = r * r * (v1 @ w @ v1) / (u2 @ w @ u2)
+    rho2 = r * s * (v1 @ w @ v2) / (-(u1 @ w @ u2))
+    rho3 = s * s * (v2 @ w @ v2) / (u1 @ w @ u1)
+    return torch.stack([rho1 - rho2, rho2 - rho3, rho1 - rho3])
+
+
+def kruppa_residuals(F: Tensor, K: Tensor) -> Tensor:
+    r"""The simplified Kruppa residuals ``(B, 3)`` of fundamental matrices ``F (B, 3, 3)`` for
+    intrinsics ``K (B, 3, 3)`` or ``(3, 3)`` (the same camera in both views). Zero for the true
+    K and a noise-free F; invariant to the scale of F.
+
+    Example:
+        >>> from torch_svdjac.geometry import make_scene
+        >>> s = make_scene(n_points=10)
+        >>> bool(kruppa_residuals(s.F[None], s.K1).abs().max() < 1e-12)
+        True
+    """
+    if F.dim() != 3 or F.shape[-2:] != (3, 3):
+        raise ValueError(f"kruppa_residuals(): argument 'F' must have shape (B, 3, 3), got {tuple(F.shape)}")
+    if K.shape[-2:] != (3, 3) or (K.dim() == 3 and K.shape[0] != F.shape[0]) or K.dim() not in (2, 3):
+        raise ValueError(f"kruppa_residuals(): argument 'K' must have shape (3, 3) or (B, 3, 3), got {tuple(K.shape)}")
+    K = K.expand(F.shape[0], 3, 3)
+    return torch.stack([_residuals_one(f.flatten(), k) for f, k in zip(F, K)])
+
+
+def self_calibrate(
+    Fs: Tensor,
+    cov_Fs: Optional[Tensor] = None,
+    *,
+    image_size: Tuple[int, int],
+    init: Optional[Tensor] = None,
+    iterations: int = 100,
+) -> Tensor:
+    r"""Intrinsics ``K (B, 3, 3)`` (zero skew: fx, fy, cx, cy) from P ≥ 2 fundamental matrices
+    per problem, minimising the Kruppa residuals — weighted by their inverse variances
+    ``1 / (∂π/∂F Λ_F ∂π/∂Fᵀ)`` (Eq. 12) when ``cov_Fs`` is given, unweighted otherwise — by a
+    Levenberg–Marquardt iteration run on all B problems at once.
+
+    Args:
+        Fs: ``(B, P, 3, 3)`` fundamental matrices of P displacements of one camera.
+        cov_Fs: ``(B, P, 9, 9)`` their covariances, or None.
+        image_size: ``(width, height)``; parameters are scaled by the width, and the default
+            start is f = width, principal point at the centre.
+        init: ``(B, 3, 3)`` or ``(3, 3)`` starting intrinsics.
+
+    Example:
+        >>> from torch_svdjac.geometry import make_scene
+        >>> scenes = [make_scene(n_points=10, generator=torch.Generator().manual_seed(i)) for i in range(3)]
+        >>> K = self_calibrate(torch.stack([s.F for s in scenes])[None], image_size=(640, 480))
+        >>> [round(v, 3) for v in (K[0, 0, 0].item(), K[0, 1, 1].item(), K[0, 0, 2].item(), K[0, 1, 2].item())]
+        [800.0, 800.0, 320.0, 240.0]
+    """
+    if Fs.dim() != 4 or Fs.shape[-2:] != (3, 3) or Fs.shape[1] < 2:
+        raise ValueError(f"self_calibrate(): argument 'Fs' must have shape (B, P, 3, 3) with P >= 2, got {tuple(Fs.shape)}")
+    if cov_Fs is not None and cov_Fs.shape != (*Fs.shape[:2], 9, 9):
+        raise ValueError(f"self_calibrate(): argument 'cov_Fs' must have shape {(*Fs.shape[:2], 9, 9)}, got {tuple(cov_Fs.shape)}")
+    if not bool(torch.isfinite(Fs).all()):
+        raise ValueError("self_calibrate(): argument 'Fs' has non-finite values")
+    B, P = Fs.shape[:2]
+    width, height = image_size
+    scale = float(width)
+    if init is None:
+        theta = torch.tensor([width, width, width / 2, height / 2], dtype=Fs.dtype).expand(B, 4) / scale
+    else:
+        A0 = init.expand(B, 3, 3)
+        theta = torch.stack([A0[:, 0, 0], A0[:, 1, 1], A0[:, 0, 2], A0[:, 1, 2]], -1) / scale
+    theta = theta.clone()
+    Fflat = Fs.flatten(-2)  # (B, P, 9)
+
+    def residuals(th: Tensor, Fb: Tensor) -> Tensor:  # (4,), (P, 9) -> (3P,)
+        A = _intrinsics(th, scale)
+        return torch.stack([_residuals_one(f, A) for f in Fb.unbind(0)]).flatten()
+
+    def weights(th: Tensor, Fb: Tensor, Cb: Tensor) -> Tensor:
+        """1/σ per residual from Eq. 10 with ∂π/∂F by jacrev through the SVD."""
+        A = _intrinsics(th, scale)
+        var = []
+        for f, C in zip(Fb.unbind(0), Cb.unbind(0)):
+            J = torch.func.jacrev(_residuals_one)(f, A)  # (3, 9)
+            var.append((J @ C @ J.mT).diagonal())
+        return torch.stack(var).flatten().clamp_min(torch.finfo(Fs.dtype).tiny).rsqrt()
+
+    batched_r = torch.func.vmap(residuals)
+    batched_J = torch.func.vmap(torch.func.jacfwd(residuals))
+    lam = torch.full((B,), 1e-3, dtype=Fs.dtype)
+    with torch.no_grad():
+        for _ in range(iterations):
+            w = (torch.stack([weights(t, f, c) for t, f, c in zip(theta, Fflat, cov_Fs)])
+                 if cov_Fs is not None else torch.ones(B, 3 * P, dtype=Fs.dtype))
+            r = batched_r(theta, Fflat) * w
+            J = batched_J(theta, Fflat) * w.unsqueeze(-1)
+            H, g = J.mT @ J, J.mT @ r.unsqueeze(-1)
+            cost = (r * r).sum(-1)
+            step = torch.linalg.solve(H + lam[:, None, None] * torch.diag_embed(H.diagonal(dim1=-2, dim2=-1) + 1e-12), -g).squeeze(-1)
+            trial = theta + step
+            r_new = batched_r(trial, Fflat) * w
+            better = (r_new * r_new).sum(-1) < cost
+            theta = torch.where(better[:, None], trial, theta)
+            lam = torch.where(better, lam / 10, lam * 10).clamp(1e-12, 1e12)
+            if bool((step.abs().max(-1).values < 1e-14).all()):
+                break
+    return _intrinsics(theta, scale)
