@@ -8,12 +8,16 @@ from .epipolar import (
     fundamental_with_covariance,
     normalize_fundamental,
 )
+from .heads import EpipoleCovarianceHead, FundamentalCovarianceHead, RelativePoseCovarianceHead
 from .kruppa import kruppa_residuals, self_calibrate
 from .pose import RelativePose, essential_from_fundamental_with_covariance, motion_with_covariance, relative_pose
 from .scenes import TwoViewScene, add_noise, make_scene
 
 __all__ = [
+    "EpipoleCovarianceHead",
     "Epipoles",
+    "FundamentalCovarianceHead",
+    "RelativePoseCovarianceHead",
     "RelativePose",
     "SphereEpipoles",
     "TwoViewScene",

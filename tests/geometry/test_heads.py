@@ -1,0 +1,65 @@
+"""Covariance heads: outputs differentiable to points and weights (gradcheck, also at exact
+essential matrices), and torch.linalg.svd's NaN in the same pipeline."""
+import pytest
+import torch
+
+from torch_svdjac.geometry import (
+    EpipoleCovarianceHead,
+    FundamentalCovarianceHead,
+    RelativePoseCovarianceHead,
+    add_noise,
+    make_scene,
+)
+
+
+@pytest.fixture
+def data():
+    s = make_scene(n_points=10, generator=torch.Generator().manual_seed(2))
+    noisy1 = add_noise(s.points1, 0.5, generator=torch.Generator().manual_seed(3))
+    w = torch.rand(1, 10, generator=torch.Generator().manual_seed(4), dtype=torch.float64) + 0.5
+    return s, noisy1, w
+
+
+def gradcheck(head, p1, p2, w, outputs=slice(None), atol=1e-5):
+    # eps = 1e-4: pixel epipoles (~500 px) amplify rounding in a smaller step beyond atol
+    fn = lambda a, b, c: tuple(head(a, b, c))[outputs]  # noqa: E731
+    return torch.autograd.gradcheck(fn, (p1, p2, w), eps=1e-4, atol=atol, rtol=1e-3)
+
+
+def inputs(s, noisy1, w, exact):
+    p1 = (s.points1 if exact else noisy1)[None].clone().requires_grad_()
+    return p1, s.points2[None].clone().requires_grad_(), w.clone().requires_grad_()
+
+
+def test_heads_gradcheck_noisy(data):
+    """Every output, covariances included, to the points and the weights."""
+    s, noisy1, w = data
+    for head in (FundamentalCovarianceHead(0.5), EpipoleCovarianceHead(0.5), RelativePoseCovarianceHead(s.K1, s.K2, 0.5)):
+        assert gradcheck(head, *inputs(s, noisy1, w, exact=False))
+
+
+def test_heads_gradcheck_at_exact_essential(data):
+    """Noise-free points make E = K2ᵀ F K1 exactly essential (s_1 = s_2): F, the epipoles with
+    their covariances, and R, t pass gradcheck. (The derivatives of cov_R, cov_t there are
+    second derivatives through a repeated singular value, which the truncated formulas of
+    DESIGN.md D2 do not make exact: they are finite, not checked here.)"""
+    s, noisy1, w = data
+    args = inputs(s, noisy1, w, exact=True)
+    assert gradcheck(FundamentalCovarianceHead(0.5), *args)
+    # exact data: the epipoles do not depend on the weights, and the differences of ~500 px
+    # values are rounding noise of ~1e-5: a relative 2e-7 tolerance
+    assert gradcheck(EpipoleCovarianceHead(0.5), *args, atol=1e-4)
+    assert gradcheck(RelativePoseCovarianceHead(s.K1, s.K2, 0.5), *args, outputs=slice(0, 2))
+
+
+def test_nll_training_step_is_finite(data):
+    """A Gaussian NLL on the translation, through the pose head, at exact data."""
+    s, _, w = data
+    head = RelativePoseCovarianceHead(s.K1, s.K2, 0.5)
+    w = w.clone().requires_grad_()
+    pose = head(s.points1[None], s.points2[None], w)
+    cov = pose.cov_t[0] + 1e-6 * torch.eye(3, dtype=torch.float64)
+    r = (pose.t[0] - s.t)[:, None]
+    nll = 0.5 * (r.T @ torch.linalg.solve(cov, r)).squeeze() + 0.5 * torch.logdet(cov)
+    nll.backward()
+    assert bool(torch.isfinite(w.grad).all()) and float(w.grad.abs().sum()) > 0

@@ -1,0 +1,68 @@
+"""``nn.Module`` covariance heads: estimates with first-order covariances, differentiable end to
+end (points and per-correspondence weights), e.g. for Gaussian negative-log-likelihood training.
+
+Example:
+    >>> import torch
+    >>> from torch_svdjac.geometry import make_scene
+    >>> s = make_scene(n_points=16)
+    >>> head = RelativePoseCovarianceHead(s.K1, s.K2, sigma=0.5)
+    >>> pose = head(s.points1[None], s.points2[None])
+    >>> pose.R.shape, pose.cov_R.shape, pose.cov_t.shape
+    (torch.Size([1, 3, 3]), torch.Size([1, 9, 9]), torch.Size([1, 3, 3]))
+"""
+from __future__ import annotations
+
+from typing import Optional, Tuple
+
+import torch
+from torch import Tensor, nn
+
+from .epipolar import Epipoles, epipoles_with_covariance, fundamental_with_covariance
+from .pose import RelativePose, essential_from_fundamental_with_covariance, motion_with_covariance
+
+__all__ = ["EpipoleCovarianceHead", "FundamentalCovarianceHead", "RelativePoseCovarianceHead"]
+
+
+class FundamentalCovarianceHead(nn.Module):
+    """``(points1, points2 (B, N, 2), weights (B, N) | None) -> (F (B, 3, 3), cov_F (B, 9, 9))``
+    by the weighted normalised 8-point algorithm (see :func:`fundamental_with_covariance`).
+
+    Args:
+        sigma: pixel noise std of the covariance model.
+    """
+
+    def __init__(self, sigma: float = 1.0):
+        super().__init__()
+        self.sigma = float(sigma)
+
+    def forward(self, points1: Tensor, points2: Tensor, weights: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+        return fundamental_with_covariance(points1, points2, sigma=self.sigma, weights=weights)
+
+
+class EpipoleCovarianceHead(nn.Module):
+    """``(points1, points2, weights | None) ->`` :class:`Epipoles` in pixels with covariances."""
+
+    def __init__(self, sigma: float = 1.0):
+        super().__init__()
+        self.fundamental = FundamentalCovarianceHead(sigma)
+
+    def forward(self, points1: Tensor, points2: Tensor, weights: Optional[Tensor] = None) -> Epipoles:
+        return epipoles_with_covariance(*self.fundamental(points1, points2, weights))
+
+
+class RelativePoseCovarianceHead(nn.Module):
+    """``(points1, points2, weights | None) ->`` :class:`RelativePose` ``(R, t, cov_R, cov_t)``
+    for cameras with intrinsics ``K1``, ``K2`` ``(3, 3)`` (registered as buffers)."""
+
+    def __init__(self, K1: Tensor, K2: Tensor, sigma: float = 1.0):
+        super().__init__()
+        self.fundamental = FundamentalCovarianceHead(sigma)
+        self.register_buffer("K1", K1.clone())
+        self.register_buffer("K2", K2.clone())
+
+    def forward(self, points1: Tensor, points2: Tensor, weights: Optional[Tensor] = None) -> RelativePose:
+        F, cov_F = self.fundamental(points1, points2, weights)
+        E, cov_E = essential_from_fundamental_with_covariance(F, cov_F, self.K1, self.K2)
+        return motion_with_covariance(E, cov_E, points1, points2, self.K1, self.K2)
+
+
