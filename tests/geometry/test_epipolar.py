@@ -113,3 +113,27 @@ def test_epipoles_at_infinity_on_the_sphere():
     tangent = e1 @ sph.basis1[0]  # first-order coordinates in the tangent plane
     frac = coverage(tangent, tangent.mean(0), sph.cov_e1[0], 0.75)
     assert 0.65 <= frac <= 0.85, frac
+
+
+def test_refined_covariance_monte_carlo():
+    """Sampson refinement with the implicit-function covariance (Csurka et al. 1997): coverage of
+    the refined estimates and a covariance no larger than the 8-point one."""
+    from torch_svdjac.geometry.epipolar import _refine_theta, _refined_F
+
+    s = scene(30, epipoles=PAPER_EPIPOLES)
+    sigma = 0.5
+    F, cov = fundamental_with_covariance(s.points1[None], s.points2[None], sigma=sigma, refine=True)
+    _, cov8 = fundamental_with_covariance(s.points1[None], s.points2[None], sigma=sigma)
+    torch.testing.assert_close(F[0], s.F, atol=1e-9, rtol=0)
+    assert float(cov[0].trace()) <= float(cov8[0].trace()) * 1.001
+    gen = torch.Generator().manual_seed(11)
+    samples = []
+    for _ in range(120):
+        p1, p2 = add_noise(s.points1, sigma, generator=gen), add_noise(s.points2, sigma, generator=gen)
+        samples.append(_refined_F(_refine_theta(p1, p2, None, 10), p1, p2))
+    samples = torch.stack(samples)
+    d = cov[0].diagonal().sqrt()
+    frac = coverage((samples - samples.mean(0)) / d, torch.zeros(9, dtype=F.dtype), cov[0] / d / d[:, None], 0.75, rank=7)
+    ratio = float(cov[0].trace() / torch.cov(samples.T).trace())
+    assert 0.6 <= frac <= 0.9, frac  # 120 samples: a wider band than the 600-sample tests
+    assert 1 / 1.5 <= ratio <= 1.5, ratio

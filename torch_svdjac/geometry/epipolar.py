@@ -113,7 +113,13 @@ def fundamental_8point(points1: Tensor, points2: Tensor, weights: Optional[Tenso
 
 
 def fundamental_with_covariance(
-    points1: Tensor, points2: Tensor, *, sigma: float = 1.0, weights: Optional[Tensor] = None
+    points1: Tensor,
+    points2: Tensor,
+    *,
+    sigma: float = 1.0,
+    weights: Optional[Tensor] = None,
+    refine: bool = False,
+    iterations: int = 20,
 ) -> Tuple[Tensor, Tensor]:
     r"""``(F, Λ_F)``: the 8-point F and its covariance under isotropic pixel noise (paper Eq. 10).
 
@@ -122,8 +128,14 @@ def fundamental_with_covariance(
     ``torch.func.jacrev``. Weights are held fixed. ``Λ_F`` has rank 7: the scale gauge and the
     rank-2 constraint remove two directions; use pseudo-inverses.
 
+    With ``refine=True`` the 8-point estimate is refined by Levenberg–Marquardt on the (weighted)
+    Sampson distances, and ``Λ_F`` comes from the implicit-function theorem at the minimum
+    (Csurka et al. 1997): ``dθ/dx = −H⁺ ∂²C/∂θ∂x`` with ``H = ∂²C/∂θ²`` (rank 7, pseudo-inverse),
+    all second derivatives by ``torch.func`` through :func:`torch_svdjac.svd`.
+
     Args:
-        points1, points2: ``(B, N, 2)`` pixels; sigma: noise std in pixels; weights: ``(B, N)``.
+        points1, points2: ``(B, N, 2)`` pixels; sigma: noise std in pixels; weights: ``(B, N)``;
+        refine: Sampson refinement; iterations: its LM iterations.
 
     Returns:
         ``F (B, 3, 3)`` and ``cov_F (B, 9, 9)`` over the row-major ``vec(F)``.
@@ -139,6 +151,10 @@ def fundamental_with_covariance(
     B, N, _ = points1.shape
 
     def single(p1, p2, w):
+        if refine:
+            F, J = _refined_with_jacobian(p1, p2, w, iterations)
+            return F, sigma**2 * J @ J.mT
+
         def f(x):
             return fundamental_8point(x[0][None], x[1][None], None if w is None else w[None])[0].flatten()
 
@@ -148,6 +164,69 @@ def fundamental_with_covariance(
 
     out = [single(points1[b], points2[b], None if weights is None else weights[b]) for b in range(B)]
     return torch.stack([o[0] for o in out]), torch.stack([o[1] for o in out])
+
+
+def _rank2(theta: Tensor) -> Tensor:
+    U, S, Vh = svd(theta.reshape(3, 3))
+    return (U * torch.cat([S[:2], torch.zeros_like(S[2:])]).unsqueeze(-2)) @ Vh
+
+
+def _refined_F(theta: Tensor, p1: Tensor, p2: Tensor) -> Tensor:
+    """F (9,) from θ, the rank-2 matrix in Hartley-normalised coordinates of (p1, p2)."""
+    T1, T2 = _normalizing_transform(p1), _normalizing_transform(p2)
+    return normalize_fundamental(T2.mT @ _rank2(theta) @ T1).flatten()
+
+
+def _sampson(theta: Tensor, p1: Tensor, p2: Tensor, w: Optional[Tensor]) -> Tensor:
+    """Signed Sampson distances (N,) in pixels: x2ᵀFx1 / |(Fx1)₁,₂, (Fᵀx2)₁,₂|."""
+    F = _refined_F(theta, p1, p2).reshape(3, 3)
+    x1, x2 = _homogeneous(p1), _homogeneous(p2)
+    Fx1, Ftx2 = x1 @ F.mT, x2 @ F
+    r = (x2 * Fx1).sum(-1) / (Fx1[:, :2].pow(2).sum(-1) + Ftx2[:, :2].pow(2).sum(-1)).sqrt()
+    return r if w is None else r * w
+
+
+def _refine_theta(p1: Tensor, p2: Tensor, w: Optional[Tensor], iterations: int) -> Tensor:
+    """θ minimising the squared Sampson distances, by LM from the 8-point estimate (|θ| = 1)."""
+    with torch.no_grad():
+        F0 = fundamental_8point(p1[None], p2[None], None if w is None else w[None])[0]
+        T1, T2 = _normalizing_transform(p1), _normalizing_transform(p2)
+        theta = torch.linalg.solve(T2.mT, torch.linalg.solve(T1.mT, F0.mT).mT).flatten()  # T2⁻ᵀ F0 T1⁻¹
+        theta = theta / theta.norm()
+        lam = 1e-3
+        jac = torch.func.jacfwd(_sampson)
+        for _ in range(iterations):
+            r = _sampson(theta, p1, p2, w)
+            J = jac(theta, p1, p2, w)
+            H, g = J.mT @ J, J.mT @ r
+            step = -torch.linalg.solve(H + lam * torch.diag(H.diagonal() + 1e-12), g)
+            trial = theta + step
+            trial = trial / trial.norm()
+            if float(_sampson(trial, p1, p2, w).pow(2).sum()) < float(r.pow(2).sum()):
+                theta, lam = trial, lam / 10
+            else:
+                lam *= 10
+            if float(step.abs().max()) < 1e-13:
+                break
+    return theta
+
+
+def _refined_with_jacobian(p1: Tensor, p2: Tensor, w: Optional[Tensor], iterations: int) -> Tuple[Tensor, Tensor]:
+    """Sampson-refined F (3, 3) and J = dvec(F)/d(p1, p2) (9, 4N) by the implicit-function theorem."""
+    N = p1.shape[0]
+    theta = _refine_theta(p1, p2, w, iterations)
+
+    def cost(th, a, b):
+        return 0.5 * _sampson(th, a, b, w).pow(2).sum()
+
+    grad = torch.func.grad(cost)
+    H = torch.func.jacfwd(grad)(theta, p1, p2)  # (9, 9), rank 7
+    G1, G2 = torch.func.jacfwd(grad, argnums=(1, 2))(theta, p1, p2)  # (9, N, 2) each
+    dtheta = -torch.linalg.pinv(H, hermitian=True, rtol=1e-9) @ torch.cat([G1.reshape(9, -1), G2.reshape(9, -1)], 1)
+    JF_theta = torch.func.jacrev(_refined_F)(theta, p1, p2)
+    JF_1, JF_2 = torch.func.jacrev(_refined_F, argnums=(1, 2))(theta, p1, p2)
+    J = JF_theta @ dtheta + torch.cat([JF_1.reshape(9, -1), JF_2.reshape(9, -1)], 1)
+    return _refined_F(theta, p1, p2).reshape(3, 3).detach(), J.reshape(9, 4 * N)
 
 
 class Epipoles(NamedTuple):
