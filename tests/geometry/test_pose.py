@@ -96,3 +96,24 @@ def test_pose_covariance_monte_carlo(sigma):
     ratio_R = float(cov_w.trace() / torch.cov(omega.T).trace())
     assert 0.65 <= frac_t <= 0.85 and 1 / 1.5 <= ratio_t <= 1.5, (frac_t, ratio_t)
     assert 0.65 <= frac_R <= 0.85 and 1 / 1.5 <= ratio_R <= 1.5, (frac_R, ratio_R)
+
+
+def test_bad_input():
+    s = scene(0)
+    E = torch.eye(3, dtype=torch.float64)[None]
+    C = torch.zeros(1, 9, 9, dtype=torch.float64)
+    p = s.points1[None]
+    with pytest.raises(ValueError, match="'E' must have shape"):
+        motion_with_covariance(E[0], C, p, p, s.K1, s.K2)
+    with pytest.raises(ValueError, match="'cov_E'"):
+        motion_with_covariance(E, C[:, :8], p, p, s.K1, s.K2)
+    bad = p.clone()
+    bad[0, 2, 1] = float("inf")
+    with pytest.raises(ValueError, match="'points2' has non-finite values at batch index 0"):
+        motion_with_covariance(E, C, p, bad, s.K1, s.K2)
+    with pytest.raises(ValueError, match="'points1' and 'points2'"):
+        relative_pose(E, p, p[:, :5], s.K1, s.K2)
+    with pytest.raises(ValueError, match="'K2'"):
+        essential_from_fundamental_with_covariance(E, C, s.K1, torch.eye(4))
+    with pytest.raises(ValueError, match="'cov_F' has non-finite"):
+        essential_from_fundamental_with_covariance(E, C * float("nan"), s.K1, s.K2)

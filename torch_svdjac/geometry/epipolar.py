@@ -39,9 +39,7 @@ def _check_points(points1, points2, weights, op: str) -> None:
     if weights is not None and weights.shape != points1.shape[:2]:
         raise ValueError(f"{op}(): argument 'weights' must have shape (B, N) = {tuple(points1.shape[:2])}, got {tuple(weights.shape)}")
     for name, p in (("points1", points1), ("points2", points2)):
-        bad = ~torch.isfinite(p).flatten(1).all(1)
-        if bool(bad.any()):
-            raise ValueError(f"{op}(): argument '{name}' has non-finite values at batch index {int(bad.nonzero()[0])}")
+        _check_finite(p, name, op)
 
 
 def _normalizing_transform(points: Tensor) -> Tensor:
@@ -255,11 +253,19 @@ def _null_vectors(Fflat: Tensor) -> Tuple[Tensor, Tensor]:
     return Vh[2], U[:, 2]
 
 
-def _check_F(F: Tensor, cov_F: Tensor, op: str) -> None:
-    if F.dim() != 3 or F.shape[-2:] != (3, 3):
-        raise ValueError(f"{op}(): argument 'F' must have shape (B, 3, 3), got {tuple(F.shape)}")
-    if cov_F.shape != (F.shape[0], 9, 9):
-        raise ValueError(f"{op}(): argument 'cov_F' must have shape (B, 9, 9), got {tuple(cov_F.shape)}")
+def _check_finite(t: Tensor, name: str, op: str) -> None:
+    bad = ~torch.isfinite(t).flatten(1).all(1)
+    if bool(bad.any()):
+        raise ValueError(f"{op}(): argument '{name}' has non-finite values at batch index {int(bad.nonzero()[0])}")
+
+
+def _check_F(F: Tensor, cov_F: Tensor, op: str, names=("F", "cov_F")) -> None:
+    if not isinstance(F, Tensor) or F.dim() != 3 or F.shape[-2:] != (3, 3):
+        raise ValueError(f"{op}(): argument '{names[0]}' must have shape (B, 3, 3), got {tuple(getattr(F, 'shape', ()))}")
+    if not isinstance(cov_F, Tensor) or cov_F.shape != (F.shape[0], 9, 9):
+        raise ValueError(f"{op}(): argument '{names[1]}' must have shape (B, 9, 9), got {tuple(getattr(cov_F, 'shape', ()))}")
+    _check_finite(F, names[0], op)
+    _check_finite(cov_F, names[1], op)
 
 
 def epipoles_with_covariance(F: Tensor, cov_F: Tensor) -> Epipoles:

@@ -13,7 +13,7 @@ import torch
 from torch import Tensor
 
 from ..linalg import svd
-from .epipolar import _check_F, normalize_fundamental
+from .epipolar import _check_F, _check_finite, normalize_fundamental
 
 __all__ = ["RelativePose", "essential_from_fundamental_with_covariance", "motion_with_covariance", "relative_pose"]
 
@@ -54,6 +54,9 @@ def essential_from_fundamental_with_covariance(F: Tensor, cov_F: Tensor, K1: Ten
         [1.0, 1.0, 0.0]
     """
     _check_F(F, cov_F, "essential_from_fundamental_with_covariance")
+    for name, K in (("K1", K1), ("K2", K2)):
+        if K.shape[-2:] != (3, 3) or K.dim() not in (2, 3):
+            raise ValueError(f"essential_from_fundamental_with_covariance(): argument '{name}' must have shape (3, 3) or (B, 3, 3), got {tuple(K.shape)}")
     K1, K2 = (K.expand(F.shape[0], 3, 3) for K in (K1, K2))
     E, cov = [], []
     for Fb, Cb, k1, k2 in zip(F, cov_F, K1, K2):
@@ -137,6 +140,10 @@ def _check_pose_inputs(E, points1, points2, op):
             f"{op}(): 'points1' and 'points2' must both have shape (B, N, 2) with B = {E.shape[0]}, "
             f"got {tuple(points1.shape)} and {tuple(points2.shape)}"
         )
+    if points1.shape[1] < 1:
+        raise ValueError(f"{op}(): cheirality needs at least one correspondence")
+    for name, t in (("E", E), ("points1", points1), ("points2", points2)):
+        _check_finite(t, name, op)
 
 
 def motion_with_covariance(E: Tensor, cov_E: Tensor, points1: Tensor, points2: Tensor, K1: Tensor, K2: Tensor) -> RelativePose:
@@ -163,7 +170,7 @@ def motion_with_covariance(E: Tensor, cov_E: Tensor, points1: Tensor, points2: T
         >>> bool(torch.allclose(pose.R[0], s.R, atol=1e-8)), bool(torch.allclose(pose.t[0], s.t, atol=1e-8))
         (True, True)
     """
-    _check_F(E, cov_E, "motion_with_covariance")
+    _check_F(E, cov_E, "motion_with_covariance", names=("E", "cov_E"))
     _check_pose_inputs(E, points1, points2, "motion_with_covariance")
     K1, K2 = (K.expand(E.shape[0], 3, 3) for K in (K1, K2))
     out = {k: [] for k in ("R", "t", "cR", "ct")}

@@ -28,7 +28,14 @@ class TwoViewScene(NamedTuple):
 
 
 def skew(v: Tensor) -> Tensor:
-    """[v]ₓ (..., 3, 3) with [v]ₓ w = v × w for v (..., 3)."""
+    """[v]ₓ (..., 3, 3) with [v]ₓ w = v × w for v (..., 3).
+
+    Example:
+        >>> skew(torch.tensor([0.0, 0.0, 1.0]))
+        tensor([[ 0., -1.,  0.],
+                [ 1.,  0., -0.],
+                [-0.,  0.,  0.]])
+    """
     z = torch.zeros_like(v[..., 0])
     return torch.stack(
         [torch.stack([z, -v[..., 2], v[..., 1]], -1), torch.stack([v[..., 2], z, -v[..., 0]], -1),
@@ -36,7 +43,12 @@ def skew(v: Tensor) -> Tensor:
 
 
 def intrinsics(focal: float, principal_point: Sequence[float], *, dtype=torch.float64) -> Tensor:
-    """K = [[f, 0, cx], [0, f, cy], [0, 0, 1]] (zero skew, unit aspect ratio)."""
+    """K = [[f, 0, cx], [0, f, cy], [0, 0, 1]] (zero skew, unit aspect ratio).
+
+    Example:
+        >>> intrinsics(800.0, (320.0, 240.0))[0]
+        tensor([800.,   0., 320.], dtype=torch.float64)
+    """
     cx, cy = principal_point
     return torch.tensor([[focal, 0.0, cx], [0.0, focal, cy], [0.0, 0.0, 1.0]], dtype=dtype)
 
@@ -122,7 +134,14 @@ def make_scene(
 def add_noise(points: Tensor, sigma: float, *, n_samples: Optional[int] = None,
               generator: Optional[torch.Generator] = None) -> Tensor:
     """``points`` plus isotropic Gaussian pixel noise of std ``sigma``; with ``n_samples``, a
-    leading dim of that many independent draws."""
+    leading dim of that many independent draws.
+
+    Example:
+        >>> add_noise(torch.zeros(5, 2, dtype=torch.float64), 1.0, n_samples=3).shape
+        torch.Size([3, 5, 2])
+    """
+    if not sigma >= 0:
+        raise ValueError(f"add_noise(): argument 'sigma' must be >= 0, got {sigma!r}")
     shape = points.shape if n_samples is None else (n_samples, *points.shape)
     return points + sigma * torch.randn(shape, generator=generator, dtype=points.dtype)
 
