@@ -7,10 +7,13 @@ finite differences, and the cost of merely writing the output — measured in on
 
 Times are medians; "x" columns are (their time) / (svd_jacobian time), so > 1 means
 svd_jacobian is faster; "floor" is svd_jacobian / fill (1 = as fast as writing the answer).
-Peak memory is the growth of the peak RSS of a fresh process running one call (Linux).
+Peak memory is the growth of the peak RSS of a fresh process running one call (Linux). Each
+shape runs in its own process with glibc's mmap/trim thresholds raised (see main()), so that
+repeated calls reuse memory instead of page-faulting fresh pages.
 """
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -94,7 +97,7 @@ def main():
     if args.shapes:
         shapes = [tuple(int(d) for d in item.split("x")) for item in args.shapes.split(",")]
     if not args.row:
-        print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, float64; each shape in a fresh process")
+        print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, float64; each shape in a fresh process (glibc keeps freed memory)")
         header = (
             f"{'shape':>14} {'output':>9} {'svd_jacobian':>13} {'jacfwd':>13} {'x':>6} {'jacrev':>13} {'x':>6} "
             f"{'finite_diff':>13} {'x':>6} {'fill':>13} {'floor':>6}"
@@ -102,12 +105,15 @@ def main():
         if not args.no_memory:
             header += f" {'peak MB (ours/jacfwd)':>22}"
         print(header, flush=True)
-        # A fresh process per shape: the allocator state left by one shape (whether large
-        # outputs come back as fresh pages) otherwise changes the next shape's timings.
+        # A fresh process per shape, with glibc told to keep freed memory: otherwise whether a
+        # large freed output is handed back to the OS (and page-faulted in again, ~4 ms per
+        # 17 MB here) depends on the allocator's history, and timings of every method become
+        # bimodal. The same setting applies to all methods, the fill baseline included.
+        env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="4294967296", MALLOC_TRIM_THRESHOLD_="4294967296")
         for shape in shapes:
             cmd = [sys.executable, __file__, "--row", "--shapes", "x".join(map(str, shape)),
                    "--skip-fd-above", str(args.skip_fd_above)] + (["--no-memory"] if args.no_memory else [])
-            subprocess.run(cmd, check=True)
+            subprocess.run(cmd, check=True, env=env)
         return
     for shape in shapes:
         A = make(shape)

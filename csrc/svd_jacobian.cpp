@@ -43,14 +43,24 @@ SVDJAC_INLINE void table(scalar_t* __restrict__ out, int64_t rows, const scalar_
                       int64_t l_row, int64_t l_col, const scalar_t* __restrict__ R, int64_t cols,
                       const scalar_t* __restrict__ w, int64_t w_stride, int64_t K, scalar_t rho,
                       bool symmetric) {
+  constexpr int64_t kBlock = 8;  // output columns accumulated in registers across m
   for (int64_t r = 0; r < rows; ++r) {
     const int64_t c0 = symmetric ? r : 0;
     scalar_t* __restrict__ o = out + r * cols;
-    for (int64_t c = c0; c < cols; ++c) o[c] = scalar_t(0);
-    for (int64_t m = 0; m < K; ++m) {
-      const scalar_t coef = L[r * l_row + m * l_col] * (w[m * w_stride] - rho);
-      const scalar_t* __restrict__ row = R + m * cols;
-      for (int64_t c = c0; c < cols; ++c) o[c] += coef * row[c];
+    int64_t c = c0;
+    for (; c + kBlock <= cols; c += kBlock) {
+      scalar_t acc[kBlock] = {};
+      for (int64_t m = 0; m < K; ++m) {
+        const scalar_t coef = L[r * l_row + m * l_col] * (w[m * w_stride] - rho);
+        const scalar_t* __restrict__ row = R + m * cols + c;
+        for (int64_t j = 0; j < kBlock; ++j) acc[j] += coef * row[j];
+      }
+      for (int64_t j = 0; j < kBlock; ++j) o[c + j] = acc[j];
+    }
+    for (; c < cols; ++c) {
+      scalar_t acc = scalar_t(0);
+      for (int64_t m = 0; m < K; ++m) acc += L[r * l_row + m * l_col] * (w[m * w_stride] - rho) * R[m * cols + c];
+      o[c] = acc;
     }
     if (rho != scalar_t(0)) o[r] += rho;
   }

@@ -47,9 +47,10 @@ def main():
               f"grad[0] = {[round(v, 6) for v in A.grad[0].tolist()]}")
     ours = A.grad
 
-    # Sign-aligned central differences (DESIGN.md D9) along a random direction.
+    # Sign-aligned central differences (DESIGN.md D9) along a random direction, on the branch
+    # torch_svdjac's factors chose (a reflection inside the repeated pair swaps U W Vᵀ and U Wᵀ Vᵀ).
     dA = torch.randn(3, 3, generator=gen, dtype=torch.float64)
-    U0, S0, Vh0 = torch.linalg.svd(E)
+    U0, S0, Vh0 = torch_svdjac.svd(E)
     U0 = U0 * torch.tensor([1.0, 1.0, float(torch.sign(torch.det(U0)))], dtype=torch.float64)
     Vh0 = Vh0 * torch.tensor([1.0, 1.0, float(torch.sign(torch.det(Vh0)))], dtype=torch.float64)[:, None]
     h, values = 1e-6, []
