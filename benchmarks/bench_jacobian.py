@@ -14,12 +14,11 @@ repeated calls reuse memory instead of page-faulting fresh pages.
 import argparse
 import json
 import os
-import statistics
 import subprocess
 import sys
-import time
 
 import torch
+from timing import timeit
 
 import torch_svdjac
 from torch_svdjac.jacobian import jacobian_nbytes
@@ -41,17 +40,6 @@ def methods(A):
         "finite_diff": lambda: torch_svdjac.finite_difference_jacobian(A),
         "fill": lambda: torch.empty(n, dtype=A.dtype).fill_(1.0),
     }
-
-
-def timeit(fn, budget=1.0, min_reps=3, max_reps=50):
-    fn()  # warm-up (and first-touch of the allocator)
-    times = []
-    start = time.perf_counter()
-    while len(times) < min_reps or (time.perf_counter() - start < budget and len(times) < max_reps):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def make(shape, seed=0):

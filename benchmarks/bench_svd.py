@@ -10,23 +10,11 @@ pulls random cotangents of (U, S, Vh) back with torch.autograd.grad (inputs have
 singular values, where torch's backward is defined); forward+jvp uses torch.func.jvp.
 """
 import argparse
-import statistics
-import time
 
 import torch
+from timing import timeit
 
 import torch_svdjac
-
-
-def timeit(fn, budget=0.5, min_reps=3, max_reps=30):
-    fn()
-    times = []
-    start = time.perf_counter()
-    while len(times) < min_reps or (time.perf_counter() - start < budget and len(times) < max_reps):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def cases(svd, A, dA, cotangents):
@@ -67,7 +55,7 @@ def main():
             ours, theirs = cases(torch_svdjac.svd, A, dA, cot), cases(torch_svd, A, dA, cot)
             cells = []
             for mode in ours:
-                t_ours, t_theirs = timeit(ours[mode]), timeit(theirs[mode])
+                t_ours, t_theirs = timeit(ours[mode], budget=0.5, max_reps=30), timeit(theirs[mode], budget=0.5, max_reps=30)
                 cells.append(f"{t_theirs / b * 1e9:9.0f} / {t_ours / b * 1e9:8.0f} = {t_theirs / t_ours:5.1f}x")
             print(f"{str(dtype).split('.')[-1]:>8} {n:>4} {b:>8} | " + " | ".join(cells), flush=True)
 
