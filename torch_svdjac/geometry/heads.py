@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from typing import Optional, Tuple
 
-import torch
+import torch  # noqa: F401  (doctests)
 from torch import Tensor, nn
 
 from .epipolar import Epipoles, epipoles_with_covariance, fundamental_with_covariance
@@ -29,6 +29,13 @@ class FundamentalCovarianceHead(nn.Module):
 
     Args:
         sigma: pixel noise std of the covariance model.
+
+    Example:
+        >>> from torch_svdjac.geometry import make_scene
+        >>> s = make_scene(n_points=12)
+        >>> F, cov = FundamentalCovarianceHead(0.5)(s.points1[None], s.points2[None])
+        >>> F.shape, cov.shape
+        (torch.Size([1, 3, 3]), torch.Size([1, 9, 9]))
     """
 
     def __init__(self, sigma: float = 1.0):
@@ -40,7 +47,14 @@ class FundamentalCovarianceHead(nn.Module):
 
 
 class EpipoleCovarianceHead(nn.Module):
-    """``(points1, points2, weights | None) ->`` :class:`Epipoles` in pixels with covariances."""
+    """``(points1, points2, weights | None) ->`` :class:`Epipoles` in pixels with covariances.
+
+    Example:
+        >>> from torch_svdjac.geometry import make_scene
+        >>> s = make_scene(n_points=12)
+        >>> EpipoleCovarianceHead(0.5)(s.points1[None], s.points2[None]).cov_e1.shape
+        torch.Size([1, 2, 2])
+    """
 
     def __init__(self, sigma: float = 1.0):
         super().__init__()
@@ -52,7 +66,8 @@ class EpipoleCovarianceHead(nn.Module):
 
 class RelativePoseCovarianceHead(nn.Module):
     """``(points1, points2, weights | None) ->`` :class:`RelativePose` ``(R, t, cov_R, cov_t)``
-    for cameras with intrinsics ``K1``, ``K2`` ``(3, 3)`` (registered as buffers)."""
+    for cameras with intrinsics ``K1``, ``K2`` ``(3, 3)`` (registered as buffers); the module
+    docstring has an example."""
 
     def __init__(self, K1: Tensor, K2: Tensor, sigma: float = 1.0):
         super().__init__()
