@@ -138,6 +138,28 @@ class JacobianKernel {
     }
   }
 
+  // The same tables as tables(x, scratch, 0, K) for one large matrix, as three BLAS GEMMs:
+  // X1 = (U * w_u[k]) U^T, Y1 = (U * C-[:, k]/2) V^T, Y2 = (V * w_v[k]) V^T stacked over k
+  // (w[k][m] = C+[m, k]/2 - rho_k), then + rho_k on the diagonals (after prepare).
+  void blas_tables(const Matrix<scalar_t>& x, scalar_t* scratch) const {
+    const int64_t M = M_, N = N_, K = K_;
+    Layout p = layout(scratch);
+    at::AutoDispatchBelowADInplaceOrView guard;
+    const auto opts = at::TensorOptions().dtype(c10::CppTypeToScalarType<scalar_t>::value);
+    auto wrap = [&](const scalar_t* ptr, at::IntArrayRef shape) {
+      return at::from_blob(const_cast<scalar_t*>(ptr), shape, opts);
+    };
+    const at::Tensor U = wrap(x.U, {M, K}), Vh = wrap(x.Vh, {K, N}), V = Vh.t();
+    const at::Tensor cpT = wrap(p.cp, {K, K}).t(), cmT = wrap(p.cm, {K, K}).t();  // [k][m]
+    const at::Tensor ru = wrap(p.rho_u, {K}), rv = wrap(p.rho_v, {K});
+    at::Tensor X1 = wrap(p.X1, {K, M, M}), Y1 = wrap(p.Y1, {K, M, N}), Y2 = wrap(p.Y2, {K, N, N});
+    X1.copy_(at::matmul(U.unsqueeze(0) * (cpT - ru.unsqueeze(1)).unsqueeze(1), U.t()));
+    Y1.copy_(at::matmul(U.unsqueeze(0) * cmT.unsqueeze(1), Vh));
+    Y2.copy_(at::matmul(V.unsqueeze(0) * (cpT - rv.unsqueeze(1)).unsqueeze(1), Vh));
+    X1.diagonal(0, 1, 2).add_(ru.unsqueeze(1));
+    Y2.diagonal(0, 1, 2).add_(rv.unsqueeze(1));
+  }
+
   // Fills output rows t in [t0, t1): t < M are rows a of dU, t >= M rows b = t - M of dVh;
   // t == M + N is dS.
   SVDJAC_INLINE void fill(const Matrix<scalar_t>& x, const scalar_t* scratch, int64_t t0, int64_t t1) const {
@@ -249,13 +271,18 @@ std::tuple<Tensor, Tensor, Tensor> svd_jacobian(const Tensor& U_in, const Tensor
                                         scratch.data());
           });
         } else {
-          // One (large) matrix: tables parallel over k, then the fill parallel over rows.
+          // One (large) matrix: the tables by BLAS (or, when small, parallel over k), then
+          // the fill parallel over rows.
           std::vector<scalar_t> scratch(kernel.scratch_size());
           const Matrix<scalar_t> x{u, sv, vh, du, ds, dvh};
           kernel.prepare(x, scratch.data());
-          at::parallel_for(0, K, 1, [&](int64_t k0, int64_t k1) {
-            jacobian_tables<scalar_t>(kernel, x, scratch.data(), k0, k1);
-          });
+          if (K >= 16) {
+            kernel.blas_tables(x, scratch.data());
+          } else {
+            at::parallel_for(0, K, 1, [&](int64_t k0, int64_t k1) {
+              jacobian_tables<scalar_t>(kernel, x, scratch.data(), k0, k1);
+            });
+          }
           at::parallel_for(0, kernel.rows(), 1, [&](int64_t t0, int64_t t1) {
             jacobian_fill<scalar_t>(kernel, x, scratch.data(), t0, t1);
           });
