@@ -276,7 +276,7 @@ std::tuple<Tensor, Tensor, Tensor> svd_jacobian(const Tensor& U_in, const Tensor
           std::vector<scalar_t> scratch(kernel.scratch_size());
           const Matrix<scalar_t> x{u, sv, vh, du, ds, dvh};
           kernel.prepare(x, scratch.data());
-          if (K >= 16) {
+          if (K >= 32) {  // below, the loops beat the ATen call overhead
             kernel.blas_tables(x, scratch.data());
           } else {
             at::parallel_for(0, K, 1, [&](int64_t k0, int64_t k1) {

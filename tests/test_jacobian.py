@@ -26,9 +26,9 @@ def test_matches_torch_jacfwd(gen, shape):
         torch.testing.assert_close(ours, theirs)
 
 
-@pytest.mark.parametrize("shape", [(20, 17), (17, 20), (16, 16)])
+@pytest.mark.parametrize("shape", [(40, 33), (33, 40), (32, 32)])
 def test_large_single_matrix_matches_torch_jacfwd(gen, shape):
-    """K >= 16 on a single matrix takes the BLAS tables."""
+    """K >= 32 on a single matrix takes the BLAS tables."""
     A = torch.randn(shape, generator=gen, dtype=torch.float64)
     for ours, theirs in zip(torch_svdjac.svd_jacobian(A)[3:], jacfwd_torch(A)):
         torch.testing.assert_close(ours, theirs, atol=1e-11, rtol=0)
@@ -75,7 +75,7 @@ def test_opcheck(gen):
 
 
 def test_bit_identical_across_thread_counts(gen):
-    single = torch.randn(40, 36, generator=gen, dtype=torch.float64)  # one large matrix: the BLAS tables
+    single = torch.randn(40, 36, generator=gen, dtype=torch.float64)  # one matrix with K >= 32: the BLAS tables
     for A in (torch.randn(500, 3, 3, generator=gen, dtype=torch.float64), torch.randn(20, 10, 10, generator=gen, dtype=torch.float64), single):
         outs = []
         for threads in (1, 2):
