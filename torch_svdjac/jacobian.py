@@ -93,10 +93,12 @@ def svd_jacobian(
             f"more than max_bytes = {_gb(max_bytes)}. Pass a larger max_bytes, split the batch, or use "
             "vector-Jacobian / Jacobian-vector products through torch_svdjac.svd (O(N³) each)."
         )
-    U, S, Vh = svd(A, degenerate_tol=tol)
-    if _use_kernels(U, S, Vh):
+    if _use_kernels(A):
+        # Nothing will differentiate the result: skip the autograd.Function around the SVD.
+        U, S, Vh = _ops.svd(A, False)
         dU, dS, dVh = _ops.svd_jacobian(U, S, Vh, tol)
     else:
+        U, S, Vh = svd(A, degenerate_tol=tol)
         dU, dS, dVh = reference.svd_jacobian(U, S, Vh, tol)
     return SVDJacobian(U, S, Vh, dU, dS, dVh)
 
