@@ -1,0 +1,1 @@
+"""Reproductions of the paper's experiments: ``python -m torch_svdjac.experiments --help``."""

@@ -1,0 +1,119 @@
+"""Paper §3.2 (Figs. 3–4): are the epipoles' analytical covariances right?
+
+640×480 images, epipoles at (526, 402) in image 1 and (458.123, 384.11) in image 2, noisy
+correspondences at several σ. For each σ: Monte-Carlo estimates of both epipoles by the
+normalised 8-point algorithm, the statistical covariance (of those estimates) and the
+analytical one (Eq. 10 through torch_svdjac.svd, at the noise-free points), and the fraction
+of estimates inside each covariance's 75 % ellipse (k = 1.665; ideally 0.75).
+"""
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+from typing import Dict, List, Sequence
+
+import torch
+
+from ..geometry import add_noise, epipoles_with_covariance, fundamental_8point, fundamental_with_covariance, make_scene
+from ..linalg import svd
+from ..uncertainty import chi2_radius, coverage
+
+EPIPOLES = ((526.0, 402.0), (458.123, 384.11))
+N_POINTS = 50
+
+
+def run(sigmas: Sequence[float], trials: int, seed: int, out: Path, progress) -> Dict:
+    scene = make_scene(n_points=N_POINTS, epipoles=EPIPOLES, generator=torch.Generator().manual_seed(seed))
+    gen = torch.Generator().manual_seed(seed + 1)
+    rows: List[Dict] = []
+    clouds = {}
+    for sigma in progress(list(sigmas), desc="epipoles: noise levels"):
+        F, cov_F = fundamental_with_covariance(scene.points1[None], scene.points2[None], sigma=sigma)
+        analytical = epipoles_with_covariance(F, cov_F)
+        p1 = add_noise(scene.points1, sigma, n_samples=trials, generator=gen)
+        p2 = add_noise(scene.points2, sigma, n_samples=trials, generator=gen)
+        U, _, Vh = svd(fundamental_8point(p1, p2))
+        row = {"sigma": sigma}
+        for name, e, cov in (("e1", Vh[:, 2], analytical.cov_e1[0]), ("e2", U[:, :, 2], analytical.cov_e2[0])):
+            px = e[:, :2] / e[:, 2:]
+            mean, stat = px.mean(0), torch.cov(px.T)
+            row[f"{name}_statistical"] = coverage(px, mean, stat)
+            row[f"{name}_analytical"] = coverage(px, mean, cov)
+            row[f"{name}_trace_ratio"] = float(cov.trace() / stat.trace())
+            clouds[(name, sigma)] = (px, mean, stat, cov)
+        rows.append(row)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "epipoles.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    figures = _figures(rows, clouds, out)
+    return {"rows": rows, "figures": figures, "settings": {"trials": trials, "points": N_POINTS, "epipoles": EPIPOLES, "seed": seed}}
+
+
+def _ellipse(mean, cov, k):
+    evals, evecs = torch.linalg.eigh(cov)
+    t = torch.linspace(0, 2 * torch.pi, 200, dtype=cov.dtype)
+    circle = torch.stack([t.cos(), t.sin()])
+    return (mean[:, None] + k * evecs @ (evals.clamp_min(0).sqrt()[:, None] * circle)).numpy()
+
+
+def _figures(rows, clouds, out: Path) -> List[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = []
+    sig = [r["sigma"] for r in rows]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, e in zip(axes, ("e1", "e2")):
+        ax.plot(sig, [r[f"{e}_statistical"] for r in rows], "o-", label="statistical")
+        ax.plot(sig, [r[f"{e}_analytical"] for r in rows], "s-", label="analytical (Eq. 10)")
+        ax.axhline(0.75, color="grey", lw=0.8, ls="--")
+        ax.set(xlabel="noise σ (pixels)", ylabel="fraction inside the 75 % ellipse", title=e, ylim=(0.4, 1.0))
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "epipoles_coverage.png", dpi=120)
+    plt.close(fig)
+    names.append("epipoles_coverage.png")
+
+    k = chi2_radius(0.75, 2)
+    levels = [s for s in sig if any(abs(s - x) < 1e-9 for x in (0.1, 1.0, 2.0))] or sig[:1]
+    fig, axes = plt.subplots(len(levels), 2, figsize=(10, 4 * len(levels)), squeeze=False)
+    for row_axes, s in zip(axes, levels):
+        for ax, e in zip(row_axes, ("e1", "e2")):
+            px, mean, stat, cov = clouds[(e, s)]
+            ax.plot(px[:, 0].numpy(), px[:, 1].numpy(), ".", color="0.7", ms=2)
+            for c, style, label in ((stat, "-", "statistical"), (cov, "--", "analytical")):
+                xy = _ellipse(mean, c, k)
+                ax.plot(xy[0], xy[1], style, label=label)
+            ax.set(title=f"{e}, σ = {s:g} px", xlabel="x (pixels)", ylabel="y (pixels)")
+            ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "epipoles_ellipses.png", dpi=120)
+    plt.close(fig)
+    names.append("epipoles_ellipses.png")
+    return names
+
+
+def report(result: Dict) -> str:
+    s = result["settings"]
+    lines = [
+        "## Epipole uncertainty (paper §3.2, Figs. 3–4)",
+        "",
+        f"{s['points']} correspondences, 640×480 images, epipoles at {s['epipoles'][0]} (image 1) and "
+        f"{s['epipoles'][1]} (image 2), {s['trials']} Monte-Carlo trials per noise level, seed {s['seed']}. "
+        "Fraction of the Monte-Carlo estimates inside the 75 % ellipse (k = 1.665) of the statistical "
+        "and of the analytical covariance (ideally 0.75), and the analytical / statistical trace ratio.",
+        "",
+        "| σ (px) | e1 statistical | e1 analytical | e1 trace ratio | e2 statistical | e2 analytical | e2 trace ratio |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in result["rows"]:
+        lines.append(
+            f"| {r['sigma']:.1f} | {r['e1_statistical']:.3f} | {r['e1_analytical']:.3f} | {r['e1_trace_ratio']:.2f} | "
+            f"{r['e2_statistical']:.3f} | {r['e2_analytical']:.3f} | {r['e2_trace_ratio']:.2f} |"
+        )
+    lines += [""] + [f"![{name}]({name})" for name in result["figures"]] + [""]
+    return "\n".join(lines)
