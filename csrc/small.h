@@ -4,6 +4,16 @@
 
 #include <cstdint>
 
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+// Hot drivers get an AVX2/FMA clone chosen at load time (the default clone runs anywhere);
+// the loops they call are inlined into each clone.
+#define SVDJAC_HOT __attribute__((target_clones("avx2,fma", "default")))
+#define SVDJAC_INLINE inline __attribute__((always_inline))
+#else
+#define SVDJAC_HOT
+#define SVDJAC_INLINE inline
+#endif
+
 namespace svdjac {
 
 constexpr int kSmallMax = 8;

@@ -50,11 +50,6 @@ void complete(T cols[][kSmallMax], int have, int want, int M) {
   }
 }
 
-#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
-#define SVDJAC_LANES_HOT __attribute__((target_clones("avx2,fma", "default")))
-#else
-#define SVDJAC_LANES_HOT
-#endif
 
 constexpr int W = 8;  // matrices rotated together, one per SIMD lane
 
@@ -100,7 +95,7 @@ bool load(Lanes<T>& x, const T* a, int64_t bs, int64_t rs, int64_t cs, int n, in
 // working precision. A lane that has converged gets identity rotations (c = 1, s = 0 exactly),
 // so its result does not depend on the other lanes.
 template <typename T>
-SVDJAC_LANES_HOT void rotate_until_orthogonal(Lanes<T>& x, int M, int N) {
+SVDJAC_HOT void rotate_until_orthogonal(Lanes<T>& x, int M, int N) {
   // |g_p . g_q| <= M eps |g_p| |g_q| is the convergence test: the rounding error of the
   // computed dot product is itself ~sqrt(M) eps |g_p| |g_q|, so a plain eps bound can be
   // unreachable (columns of very different norms keep re-rotating and lose orthogonality).

@@ -25,15 +25,6 @@ namespace {
 
 using at::Tensor;
 
-#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
-// The drivers below get an AVX2/FMA clone chosen at load time (the default clone runs
-// anywhere); the loops they call are inlined into each clone.
-#define SVDJAC_HOT __attribute__((target_clones("avx2,fma", "default")))
-#define SVDJAC_INLINE inline __attribute__((always_inline))
-#else
-#define SVDJAC_HOT
-#define SVDJAC_INLINE inline
-#endif
 
 // out[r, c] = sum_m L[r, m] (w[m] - rho) R[m, c] + delta_rc rho, with L[r, m] at
 // L[r * l_row + m * l_col], R row-major (K, cols), w[m] at w[m * w_stride]. If symmetric

@@ -1,6 +1,4 @@
 """Accuracy of the fused small-matrix SVD against LAPACK on random and adversarial inputs."""
-import math
-
 import mpmath
 import pytest
 import torch
@@ -126,4 +124,3 @@ def test_path_switch_changes_kernels(gen):
     torch_svdjac.set_path(before)
     assert "svdjac::svd" in names["auto"] and "aten::linalg_svd" not in names["auto"]
     assert "aten::linalg_svd" in names["lapack"]
-    assert math.isfinite(float(A.sum()))

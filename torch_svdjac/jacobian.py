@@ -64,9 +64,9 @@ def svd_jacobian(
             cost O(N³) each.
 
     Returns:
-        :class:`SVDJacobian` ``(U, S, Vh, dU, dS, dVh)``. ``U, S, Vh`` are differentiable as
-        from :func:`torch_svdjac.svd`; the Jacobian is differentiable too when ``A``
-        requires grad (it is then computed by ``reference.py``).
+        :class:`SVDJacobian` ``(U, S, Vh, dU, dS, dVh)``. When ``A`` requires grad (and grad
+        mode is on), all six are differentiable: the factors come from :func:`torch_svdjac.svd`
+        and the Jacobian from ``reference.py``; otherwise the C++ kernels compute them.
 
     Raises:
         ValueError: the output would exceed ``max_bytes`` (the message states its size), or
