@@ -46,13 +46,13 @@ def _normalizing_transform(points: Tensor) -> Tensor:
     """Hartley's T (..., 3, 3): centroid to the origin, mean distance √2."""
     centroid = points.mean(-2)
     scale = 2.0**0.5 / (points - centroid.unsqueeze(-2)).norm(dim=-1).mean(-1)
-    T = torch.zeros((*points.shape[:-2], 3, 3), dtype=points.dtype, device=points.device)
-    T[..., 0, 0] = scale
-    T[..., 1, 1] = scale
-    T[..., 0, 2] = -scale * centroid[..., 0]
-    T[..., 1, 2] = -scale * centroid[..., 1]
-    T[..., 2, 2] = 1.0
-    return T
+    zero, one = torch.zeros_like(scale), torch.ones_like(scale)
+    rows = [
+        torch.stack([scale, zero, -scale * centroid[..., 0]], -1),
+        torch.stack([zero, scale, -scale * centroid[..., 1]], -1),
+        torch.stack([zero, zero, one], -1),
+    ]
+    return torch.stack(rows, -2)
 
 
 def _homogeneous(points: Tensor) -> Tensor:
@@ -95,6 +95,11 @@ def fundamental_8point(points1: Tensor, points2: Tensor, weights: Optional[Tenso
         True
     """
     _check_points(points1, points2, weights, "fundamental_8point")
+    return _eight_point(points1, points2, weights)
+
+
+def _eight_point(points1: Tensor, points2: Tensor, weights: Optional[Tensor]) -> Tensor:
+    """fundamental_8point without the argument checks (so that torch.func.vmap can map it)."""
     T1, T2 = _normalizing_transform(points1), _normalizing_transform(points2)
     x1 = _homogeneous(points1) @ T1.mT
     x2 = _homogeneous(points2) @ T2.mT
@@ -148,20 +153,21 @@ def fundamental_with_covariance(
     _check_points(points1, points2, weights, "fundamental_with_covariance")
     B, N, _ = points1.shape
 
-    def single(p1, p2, w):
-        if refine:
-            F, J = _refined_with_jacobian(p1, p2, w, iterations)
-            return F, sigma**2 * J @ J.mT
+    if refine:  # per problem: the Levenberg–Marquardt loop is data-dependent
+        ws = weights.unbind(0) if weights is not None else [None] * B
+        out = [_refined_with_jacobian(p1, p2, w, iterations) for p1, p2, w in zip(points1, points2, ws)]
+        F = torch.stack([o[0] for o in out])
+        J = torch.stack([o[1] for o in out])
+        return F, sigma**2 * J @ J.mT
 
-        def f(x):
-            return fundamental_8point(x[0][None], x[1][None], None if w is None else w[None])[0].flatten()
+    def vec_F(x, w):  # x: (2, N, 2) = both images' points of one problem
+        return _eight_point(x[0], x[1], w).flatten()
 
-        x = torch.stack([p1, p2])
-        J = torch.func.jacrev(f)(x).reshape(9, 4 * N)
-        return f(x).reshape(3, 3), sigma**2 * J @ J.mT
-
-    out = [single(points1[b], points2[b], None if weights is None else weights[b]) for b in range(B)]
-    return torch.stack([o[0] for o in out]), torch.stack([o[1] for o in out])
+    x = torch.stack([points1, points2], 1)  # (B, 2, N, 2)
+    w_dims = None if weights is None else 0
+    F = torch.func.vmap(vec_F, in_dims=(0, w_dims))(x, weights).reshape(B, 3, 3)
+    J = torch.func.vmap(torch.func.jacrev(vec_F), in_dims=(0, w_dims))(x, weights).reshape(B, 9, 4 * N)
+    return F, sigma**2 * J @ J.mT
 
 
 def _rank2(theta: Tensor) -> Tensor:
@@ -287,12 +293,10 @@ def epipoles_with_covariance(F: Tensor, cov_F: Tensor) -> Epipoles:
         e1, e2 = _null_vectors(Fflat)
         return torch.cat([e1[:2] / e1[2], e2[:2] / e2[2]])
 
-    e, cov = [], []
-    for Fb, Cb in zip(F, cov_F):
-        J = torch.func.jacrev(pixels)(Fb.flatten())
-        e.append(pixels(Fb.flatten()))
-        cov.append(J @ Cb @ J.mT)
-    e, cov = torch.stack(e), torch.stack(cov)
+    Fflat = F.flatten(-2)
+    e = torch.func.vmap(pixels)(Fflat)
+    J = torch.func.vmap(torch.func.jacrev(pixels))(Fflat)
+    cov = J @ cov_F @ J.mT
     return Epipoles(e[:, :2], cov[:, :2, :2], e[:, 2:], cov[:, 2:, 2:])
 
 
@@ -318,21 +322,15 @@ def epipoles_on_sphere_with_covariance(F: Tensor, cov_F: Tensor) -> SphereEpipol
     _check_F(F, cov_F, "epipoles_on_sphere_with_covariance")
 
     def unit(Fflat):
+        def fix(e):  # sign gauge: the largest-magnitude coordinate positive
+            return e * torch.sign(torch.gather(e, 0, e.detach().abs().argmax(0, keepdim=True)))
+
         e1, e2 = _null_vectors(Fflat)
-        fix = lambda e: e * torch.sign(e[e.detach().abs().argmax()])  # noqa: E731
         return torch.cat([fix(e1), fix(e2)])
 
-    out = {k: [] for k in ("e1", "c1", "e2", "c2", "b1", "b2")}
-    for Fb, Cb in zip(F, cov_F):
-        e = unit(Fb.flatten())
-        J = torch.func.jacrev(unit)(Fb.flatten())
-        C = J @ Cb @ J.mT
-        b1, b2 = _tangent_basis(e[:3]), _tangent_basis(e[3:])
-        out["e1"].append(e[:3])
-        out["e2"].append(e[3:])
-        out["b1"].append(b1)
-        out["b2"].append(b2)
-        out["c1"].append(b1.mT @ C[:3, :3] @ b1)
-        out["c2"].append(b2.mT @ C[3:, 3:] @ b2)
-    st = {k: torch.stack(v) for k, v in out.items()}
-    return SphereEpipoles(st["e1"], st["c1"], st["e2"], st["c2"], st["b1"], st["b2"])
+    Fflat = F.flatten(-2)
+    e = torch.func.vmap(unit)(Fflat)
+    C = torch.func.vmap(torch.func.jacrev(unit))(Fflat)
+    C = C @ cov_F @ C.mT
+    b1, b2 = torch.func.vmap(_tangent_basis)(e[:, :3]), torch.func.vmap(_tangent_basis)(e[:, 3:])
+    return SphereEpipoles(e[:, :3], b1.mT @ C[:, :3, :3] @ b1, e[:, 3:], b2.mT @ C[:, 3:, 3:] @ b2, b1, b2)

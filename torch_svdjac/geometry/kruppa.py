@@ -54,8 +54,7 @@ def kruppa_residuals(F: Tensor, K: Tensor) -> Tensor:
         raise ValueError(f"kruppa_residuals(): argument 'F' must have shape (B, 3, 3), got {tuple(F.shape)}")
     if K.shape[-2:] != (3, 3) or (K.dim() == 3 and K.shape[0] != F.shape[0]) or K.dim() not in (2, 3):
         raise ValueError(f"kruppa_residuals(): argument 'K' must have shape (3, 3) or (B, 3, 3), got {tuple(K.shape)}")
-    K = K.expand(F.shape[0], 3, 3)
-    return torch.stack([_residuals_one(f.flatten(), k) for f, k in zip(F, K)])
+    return torch.func.vmap(_residuals_one)(F.flatten(-2), K.expand(F.shape[0], 3, 3))
 
 
 def self_calibrate(
@@ -103,24 +102,20 @@ def self_calibrate(
     Fflat = Fs.flatten(-2)  # (B, P, 9)
 
     def residuals(th: Tensor, Fb: Tensor) -> Tensor:  # (4,), (P, 9) -> (3P,)
-        A = _intrinsics(th, scale)
-        return torch.stack([_residuals_one(f, A) for f in Fb.unbind(0)]).flatten()
+        return torch.func.vmap(_residuals_one, in_dims=(0, None))(Fb, _intrinsics(th, scale)).flatten()
 
     def weights(th: Tensor, Fb: Tensor, Cb: Tensor) -> Tensor:
         """1/σ per residual from Eq. 10 with ∂π/∂F by jacrev through the SVD."""
-        A = _intrinsics(th, scale)
-        var = []
-        for f, C in zip(Fb.unbind(0), Cb.unbind(0)):
-            J = torch.func.jacrev(_residuals_one)(f, A)  # (3, 9)
-            var.append((J @ C @ J.mT).diagonal())
-        return torch.stack(var).flatten().clamp_min(torch.finfo(Fs.dtype).tiny).rsqrt()
+        J = torch.func.vmap(torch.func.jacrev(_residuals_one), in_dims=(0, None))(Fb, _intrinsics(th, scale))  # (P, 3, 9)
+        var = (J @ Cb @ J.mT).diagonal(dim1=-2, dim2=-1)
+        return var.flatten().clamp_min(torch.finfo(Fs.dtype).tiny).rsqrt()
 
     batched_r = torch.func.vmap(residuals)
     batched_J = torch.func.vmap(torch.func.jacfwd(residuals))
     lam = torch.full((B,), 1e-3, dtype=Fs.dtype)
     with torch.no_grad():
         for _ in range(iterations):
-            w = (torch.stack([weights(t, f, c) for t, f, c in zip(theta, Fflat, cov_Fs)])
+            w = (torch.func.vmap(weights)(theta, Fflat, cov_Fs)
                  if cov_Fs is not None else torch.ones(B, 3 * P, dtype=Fs.dtype))
             r = batched_r(theta, Fflat) * w
             J = batched_J(theta, Fflat) * w.unsqueeze(-1)

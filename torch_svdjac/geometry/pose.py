@@ -58,12 +58,10 @@ def essential_from_fundamental_with_covariance(F: Tensor, cov_F: Tensor, K1: Ten
         if K.shape[-2:] != (3, 3) or K.dim() not in (2, 3):
             raise ValueError(f"essential_from_fundamental_with_covariance(): argument '{name}' must have shape (3, 3) or (B, 3, 3), got {tuple(K.shape)}")
     K1, K2 = (K.expand(F.shape[0], 3, 3) for K in (K1, K2))
-    E, cov = [], []
-    for Fb, Cb, k1, k2 in zip(F, cov_F, K1, K2):
-        J = torch.func.jacrev(_essential)(Fb.flatten(), k1, k2)
-        E.append(_essential(Fb.flatten(), k1, k2).reshape(3, 3))
-        cov.append(J @ Cb @ J.mT)
-    return torch.stack(E), torch.stack(cov)
+    Fflat = F.flatten(-2)
+    E = torch.func.vmap(_essential)(Fflat, K1, K2)
+    J = torch.func.vmap(torch.func.jacrev(_essential))(Fflat, K1, K2)
+    return E.reshape(-1, 3, 3), J @ cov_F @ J.mT
 
 
 def _pose(Eflat: Tensor, transpose_w: bool, t_sign: float) -> Tensor:
