@@ -57,6 +57,15 @@ def test_noisy_weighted_and_unweighted_in_one_call_each():
     assert float(err_w[:, :2].median()) < 0.15 and float(err_u[:, :2].median()) < 0.15
 
 
+def test_noise_free_recovery_general_intrinsics():
+    """fx != fy and an off-centre principal point (make_scene with K), from the default start."""
+    K = torch.tensor([[900.0, 0, 310], [0, 860, 250], [0, 0, 1]], dtype=torch.float64)
+    gen = torch.Generator().manual_seed(7)
+    Fs = torch.stack([make_scene(n_points=12, K=K, generator=gen).F for _ in range(3)])[None]
+    got = self_calibrate(Fs, image_size=(640, 480))[0]
+    assert float(((params(got) - params(K)).abs() / params(K)).max()) < 1e-6
+
+
 def test_bad_input():
     F = torch.eye(3, dtype=torch.float64)[None]
     with pytest.raises(ValueError, match="'Fs' must have shape"):
@@ -67,3 +76,5 @@ def test_bad_input():
         kruppa_residuals(torch.eye(3), torch.eye(3))
     with pytest.raises(ValueError, match="'K'"):
         kruppa_residuals(F, torch.eye(4))
+    with pytest.raises(ValueError, match="argument 'K' must be a finite invertible"):
+        make_scene(K=torch.zeros(3, 3))

@@ -12,6 +12,8 @@ from torch_svdjac.geometry import (
     make_scene,
     motion_with_covariance,
     relative_pose,
+    rotation_vector,
+    rotation_vector_covariance,
 )
 from torch_svdjac.geometry import pose as pose_module
 from torch_svdjac.uncertainty import coverage
@@ -83,19 +85,33 @@ def test_pose_covariance_monte_carlo(sigma):
     # t on the unit sphere: rank-2 covariance, 2 dof
     frac_t = coverage(ts, ts.mean(0), pose.cov_t[0], 0.75)
     ratio_t = float(pose.cov_t[0].trace() / torch.cov(ts.T).trace())
-    # R as a rotation vector about the mean: δω = vee(δR Rᵀ)
-    Rm = pose.R[0]
-    D = Rs @ Rm.T
-    omega = torch.stack([D[:, 2, 1] - D[:, 1, 2], D[:, 0, 2] - D[:, 2, 0], D[:, 1, 0] - D[:, 0, 1]], -1) / 2
-    # L: vec(δR) -> vee(skew(δR Rᵀ)), one column per entry of R
-    basis = torch.eye(9, dtype=Rm.dtype).reshape(9, 3, 3)
-    dD = basis @ Rm.T
-    L = (torch.stack([dD[:, 2, 1] - dD[:, 1, 2], dD[:, 0, 2] - dD[:, 2, 0], dD[:, 1, 0] - dD[:, 0, 1]], -1) / 2).T
-    cov_w = L @ pose.cov_R[0] @ L.T
+    # R as a rotation vector about the estimate: R = exp([ω]ₓ) R̂
+    omega = rotation_vector(Rs, pose.R[0])
+    cov_w = rotation_vector_covariance(pose.R, pose.cov_R)[0]
     frac_R = coverage(omega, omega.mean(0), cov_w, 0.75)
     ratio_R = float(cov_w.trace() / torch.cov(omega.T).trace())
     assert 0.65 <= frac_t <= 0.85 and 1 / 1.5 <= ratio_t <= 1.5, (frac_t, ratio_t)
     assert 0.65 <= frac_R <= 0.85 and 1 / 1.5 <= ratio_R <= 1.5, (frac_R, ratio_R)
+
+
+def test_rotation_vector_round_trip_and_covariance(gen):
+    """rotation_vector inverts exp([ω]ₓ) R_ref up to angles near π, and rotation_vector_covariance
+    is the covariance of ω for small random perturbations of vec(R) (first order)."""
+    from torch_svdjac.geometry.scenes import skew
+
+    R_ref = torch.linalg.matrix_exp(skew(torch.randn(3, generator=gen, dtype=torch.float64)))
+    for angle in (0.0, 1e-9, 0.3, 2.0, 3.0):
+        axis = torch.randn(3, generator=gen, dtype=torch.float64)
+        w = angle * axis / axis.norm()
+        torch.testing.assert_close(rotation_vector(torch.linalg.matrix_exp(skew(w)) @ R_ref, R_ref), w, atol=1e-9, rtol=0)
+    # Monte-Carlo: δω = ε J with ε ~ N(0, I) in a random 3-dim tangent basis, vec(δR) = vec([δω]ₓ R)
+    A = torch.randn(3, 3, generator=gen, dtype=torch.float64)
+    cov_w = 1e-8 * A @ A.T
+    L = torch.stack([(skew(e) @ R_ref).flatten() for e in torch.eye(3, dtype=torch.float64)], -1)  # (9, 3)
+    got = rotation_vector_covariance(R_ref[None], (L @ cov_w @ L.T)[None])[0]
+    torch.testing.assert_close(got, cov_w, atol=1e-20, rtol=1e-10)
+    with pytest.raises(ValueError, match="'R' and 'cov_R'"):
+        rotation_vector_covariance(R_ref, torch.eye(9))
 
 
 def test_bad_input():

@@ -1,9 +1,10 @@
-"""``python -m torch_svdjac.experiments [epipoles|all] [--quick] [--trials N] [--out DIR] [--seed S]``
+"""``python -m torch_svdjac.experiments [epipoles|motion|selfcalib|all] [--quick] [--trials N] [--out DIR] [--seed S]``
 
 Reproduces the paper's experiments and writes CSV files, PNG figures and ``report.md`` to
-``--out``. ``--quick`` runs reduced settings in well under five minutes on two cores; the
-default uses the paper's (σ = 0.1 … 2.0 in steps of 0.1, 1000 trials). Implemented so far:
-``epipoles`` (§3.2, Figs. 3–4).
+``--out``. ``--quick`` runs reduced settings in a few minutes on two cores; the default uses the
+paper's: ``epipoles`` (§3.2, Figs. 3–4) and ``motion`` (§3.3) at σ = 0.1 … 2.0 px in steps of
+0.1 with 1000 trials, ``selfcalib`` (§3.1, Figs. 1–2) at σ = 0 … 4 px in steps of 0.1 with 100
+trials. ``--sigmas`` and ``--trials`` override every experiment's settings.
 """
 from __future__ import annotations
 
@@ -12,9 +13,9 @@ import sys
 import time
 from pathlib import Path
 
-from . import epipoles
+from . import epipoles, motion, selfcalib
 
-EXPERIMENTS = {"epipoles": epipoles}
+EXPERIMENTS = {"epipoles": epipoles, "motion": motion, "selfcalib": selfcalib}
 
 
 def _progress(enabled: bool):
@@ -37,30 +38,36 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.trials is not None and args.trials < 10:
         parser.error("--trials must be at least 10")
-
+    sigmas = None
     if args.sigmas:
-        sigmas = [float(x) for x in args.sigmas.split(",")]
-    elif args.quick:
-        sigmas = [0.1, 0.5, 1.0, 1.5, 2.0]
-    else:
-        sigmas = [round(0.1 * i, 1) for i in range(1, 21)]
-    trials = args.trials or (200 if args.quick else 1000)
+        try:
+            sigmas = [float(x) for x in args.sigmas.split(",")]
+        except ValueError:
+            parser.error(f"--sigmas must be comma-separated numbers, got {args.sigmas!r}")
+        if any(not s >= 0 for s in sigmas):
+            parser.error("--sigmas must be non-negative")
+
     names = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]
     progress = _progress(not args.no_progress)
-
     start = time.perf_counter()
-    sections = []
+    sections, timings = [], []
     for name in names:
-        result = EXPERIMENTS[name].run(sigmas, trials, args.seed, args.out, progress)
-        sections.append(EXPERIMENTS[name].report(result))
+        module = EXPERIMENTS[name]
+        settings = module.QUICK if args.quick else module.FULL
+        t0 = time.perf_counter()
+        result = module.run(sigmas or settings["sigmas"], args.trials or settings["trials"], args.seed, args.out, progress)
+        timings.append(f"{name} {time.perf_counter() - t0:.0f} s")
+        sections.append(module.report(result))
     mode = "quick" if args.quick else "full"
+    command = " ".join(argv if argv is not None else sys.argv[1:])
     header = [
         "# torch_svdjac — paper reproductions",
         "",
-        f"Mode: {mode}; command: `python -m torch_svdjac.experiments {' '.join(argv if argv is not None else sys.argv[1:])}`; "
-        f"{time.perf_counter() - start:.0f} s.",
+        f"Mode: {mode}; command: `python -m torch_svdjac.experiments {command}`; "
+        f"{time.perf_counter() - start:.0f} s ({', '.join(timings)}).",
         "",
     ]
+    args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "report.md").write_text("\n".join(header + sections))
     print(f"wrote {args.out / 'report.md'}")
     return 0

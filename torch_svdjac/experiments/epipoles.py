@@ -18,6 +18,8 @@ from ..geometry import add_noise, epipoles_with_covariance, fundamental_8point, 
 from ..linalg import svd
 from ..uncertainty import chi2_radius, coverage
 
+QUICK = {"sigmas": [0.1, 0.5, 1.0, 1.5, 2.0], "trials": 200}
+FULL = {"sigmas": [round(0.1 * i, 1) for i in range(1, 21)], "trials": 1000}
 EPIPOLES = ((526.0, 402.0), (458.123, 384.11))
 N_POINTS = 50
 

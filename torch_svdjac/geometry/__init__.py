@@ -10,7 +10,14 @@ from .epipolar import (
 )
 from .heads import EpipoleCovarianceHead, FundamentalCovarianceHead, RelativePoseCovarianceHead
 from .kruppa import kruppa_residuals, self_calibrate
-from .pose import RelativePose, essential_from_fundamental_with_covariance, motion_with_covariance, relative_pose
+from .pose import (
+    RelativePose,
+    essential_from_fundamental_with_covariance,
+    motion_with_covariance,
+    relative_pose,
+    rotation_vector,
+    rotation_vector_covariance,
+)
 from .scenes import TwoViewScene, add_noise, make_scene
 
 __all__ = [
@@ -32,5 +39,7 @@ __all__ = [
     "motion_with_covariance",
     "normalize_fundamental",
     "relative_pose",
+    "rotation_vector",
+    "rotation_vector_covariance",
     "self_calibrate",
 ]

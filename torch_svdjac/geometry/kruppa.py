@@ -127,6 +127,8 @@ def self_calibrate(
             better = (r_new * r_new).sum(-1) < cost
             theta = torch.where(better[:, None], trial, theta)
             lam = torch.where(better, lam / 10, lam * 10).clamp(1e-12, 1e12)
-            if bool((step.abs().max(-1).values < 1e-14).all()):
+            # done when every problem has stopped moving (relative step) or stopped improving
+            stalled = (step.abs().max(-1).values < 1e-12 * (1 + theta.abs().max(-1).values)) | (lam >= 1e12)
+            if bool(stalled.all()):
                 break
     return _intrinsics(theta, scale)

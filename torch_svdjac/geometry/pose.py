@@ -15,7 +15,14 @@ from torch import Tensor
 from ..linalg import svd
 from .epipolar import _check_F, _check_finite, normalize_fundamental
 
-__all__ = ["RelativePose", "essential_from_fundamental_with_covariance", "motion_with_covariance", "relative_pose"]
+__all__ = [
+    "RelativePose",
+    "essential_from_fundamental_with_covariance",
+    "motion_with_covariance",
+    "relative_pose",
+    "rotation_vector",
+    "rotation_vector_covariance",
+]
 
 _W = ((0.0, -1.0, 0.0), (1.0, 0.0, 0.0), (0.0, 0.0, 1.0))
 
@@ -183,3 +190,48 @@ def motion_with_covariance(E: Tensor, cov_E: Tensor, points1: Tensor, points2: T
         out["ct"].append(C[9:, 9:])
     st = {k: torch.stack(v) for k, v in out.items()}
     return RelativePose(st["R"], st["t"], st["cR"], st["ct"])
+
+
+def _vee(M: Tensor) -> Tensor:
+    """The axial vector of the antisymmetric part of M (..., 3, 3)."""
+    return torch.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], -1) / 2
+
+
+def rotation_vector(R: Tensor, R_ref: Tensor) -> Tensor:
+    r"""The rotation vectors ``ω (*, 3)`` with ``R = exp([ω]ₓ) R_ref``: ``log(R R_refᵀ)`` as axis × angle.
+
+    The tangent coordinates in which :func:`rotation_vector_covariance` expresses ``Λ_R``, e.g.
+    to compare Monte-Carlo rotations with it. Angles up to π (less a few degrees near it).
+
+    Example:
+        >>> from torch_svdjac.geometry.scenes import skew
+        >>> w = torch.tensor([0.1, -0.2, 0.3], dtype=torch.float64)
+        >>> rotation_vector(torch.linalg.matrix_exp(skew(w)), torch.eye(3, dtype=torch.float64))
+        tensor([ 0.1000, -0.2000,  0.3000], dtype=torch.float64)
+    """
+    D = R @ R_ref.mT
+    cos = ((D.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
+    angle = torch.acos(cos)
+    sin = torch.sin(angle)
+    small = sin < 1e-8  # θ / sin θ -> 1
+    factor = torch.where(small, torch.ones_like(angle), angle / torch.where(small, torch.ones_like(sin), sin))
+    return factor.unsqueeze(-1) * _vee(D)
+
+
+def rotation_vector_covariance(R: Tensor, cov_R: Tensor) -> Tensor:
+    r"""``Λ_ω (B, 3, 3)``: the covariance ``cov_R (B, 9, 9)`` of the row-major ``vec(R)`` expressed in
+    the rotation vector ``ω`` of ``R + δR = exp([ω]ₓ) R`` (to first order ``ω = vee(δR Rᵀ)``).
+
+    Example:
+        >>> R = torch.eye(3, dtype=torch.float64)[None]
+        >>> rotation_vector_covariance(R, torch.eye(9, dtype=torch.float64)[None]).diagonal(dim1=-2, dim2=-1)
+        tensor([[0.5000, 0.5000, 0.5000]], dtype=torch.float64)
+    """
+    if R.dim() != 3 or R.shape[-2:] != (3, 3) or cov_R.shape != (R.shape[0], 9, 9):
+        raise ValueError(
+            f"rotation_vector_covariance(): arguments 'R' and 'cov_R' must have shapes (B, 3, 3) and (B, 9, 9), "
+            f"got {tuple(R.shape)} and {tuple(cov_R.shape)}"
+        )
+    basis = torch.eye(9, dtype=R.dtype, device=R.device).reshape(9, 3, 3)
+    L = _vee(basis.unsqueeze(0) @ R.mT.unsqueeze(1)).mT  # (B, 3, 9): one column per entry of R
+    return L @ cov_R @ L.mT

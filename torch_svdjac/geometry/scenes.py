@@ -73,6 +73,7 @@ def make_scene(
     R: Optional[Tensor] = None,
     t: Optional[Tensor] = None,
     depth: Tuple[float, float] = (4.0, 10.0),
+    K: Optional[Tensor] = None,
     generator: Optional[torch.Generator] = None,
     dtype: torch.dtype = torch.float64,
 ) -> TwoViewScene:
@@ -84,6 +85,8 @@ def make_scene(
         R, t: the pose instead (``t`` is normalised). Default: a random small rotation and a
             random sideways-and-forward translation.
         depth: range of the points' depth in camera 1 (the baseline is 1).
+        K: ``(3, 3)`` intrinsics of both cameras instead of ``focal`` with the principal point at
+            the image centre.
 
     Example:
         >>> s = make_scene(n_points=20, generator=torch.Generator().manual_seed(0))
@@ -94,7 +97,12 @@ def make_scene(
         raise ValueError(f"make_scene(): argument 'n_points' must be positive, got {n_points}")
     gen = generator if generator is not None else torch.Generator().manual_seed(0)
     width, height = image_size
-    K = intrinsics(focal, (width / 2.0, height / 2.0), dtype=dtype)
+    if K is None:
+        K = intrinsics(focal, (width / 2.0, height / 2.0), dtype=dtype)
+    elif K.shape != (3, 3) or not bool(torch.isfinite(K).all()) or float(torch.linalg.det(K)) == 0:
+        raise ValueError(f"make_scene(): argument 'K' must be a finite invertible (3, 3) matrix, got shape {tuple(K.shape)}")
+    else:
+        K = K.to(dtype)
     Kinv = torch.linalg.inv(K)
     if epipoles is not None:
         e1, e2 = (torch.tensor([float(e[0]), float(e[1]), 1.0], dtype=dtype) for e in epipoles)
