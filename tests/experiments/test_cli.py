@@ -31,6 +31,7 @@ def test_motion_tiny(tmp_path):
         for key in ("R_trace_ratio", "t_trace_ratio"):
             assert 0.6 <= float(r[key]) <= 1.5, (key, r[key])
         assert 0.0 < float(r["R_rms_deg"]) < 5.0 and 0.0 < float(r["t_rms_deg"]) < 5.0
+        assert 0 <= int(r["wrong_branch"]) <= 3  # of 150: cheirality rarely fails at 1 px
     assert "Rigid-motion uncertainty" in (tmp_path / "report.md").read_text()
 
 

@@ -39,17 +39,17 @@ def test_heads_gradcheck_noisy(data):
 
 
 def test_heads_gradcheck_at_exact_essential(data):
-    """Noise-free points make E = K2ᵀ F K1 exactly essential (s_1 = s_2): F, the epipoles with
-    their covariances, and R, t pass gradcheck. (The derivatives of cov_R, cov_t there are
-    second derivatives through a repeated singular value, which the truncated formulas of
-    DESIGN.md D2 do not make exact: they are finite, not checked here.)"""
+    """Noise-free points make E = K2ᵀ F K1 exactly essential (s_1 = s_2): every output passes
+    gradcheck, cov_R and cov_t included — second derivatives through the repeated pair, exact
+    because the pose is computed from the null vectors and the closed-form orthogonal factor
+    (pose._pose), never from the pair's individual singular vectors."""
     s, noisy1, w = data
     args = inputs(s, noisy1, w, exact=True)
     assert gradcheck(FundamentalCovarianceHead(0.5), *args)
     # exact data: the epipoles do not depend on the weights, and the differences of ~500 px
     # values are rounding noise of ~1e-5: a relative 2e-7 tolerance
     assert gradcheck(EpipoleCovarianceHead(0.5), *args, atol=1e-4)
-    assert gradcheck(RelativePoseCovarianceHead(s.K1, s.K2, 0.5), *args, outputs=slice(0, 2))
+    assert gradcheck(RelativePoseCovarianceHead(s.K1, s.K2, 0.5), *args)
 
 
 def test_nll_training_step_is_finite(data):

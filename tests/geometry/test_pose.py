@@ -57,6 +57,24 @@ def test_gradcheck_at_exact_essential():
     assert torch.autograd.gradcheck(pipeline(s), (p1, p2))
 
 
+@pytest.mark.parametrize("transpose_w", [False, True])
+def test_pose_second_derivatives_exact_at_exact_essential(transpose_w):
+    """gradgradcheck of E -> (vec R, t) at E = [t]x R (s_1 = s_2 exactly): the pose comes from the
+    null vectors and the closed-form orthogonal factor, so its Hessian is exact there (the
+    pair's own singular vectors would not give it: DESIGN.md D2 truncates their 0/0 limits)."""
+    from torch_svdjac.geometry.scenes import skew
+
+    g = torch.Generator().manual_seed(11)
+    R = torch.linalg.matrix_exp(skew(torch.randn(3, generator=g, dtype=torch.float64)))
+    t = torch.randn(3, generator=g, dtype=torch.float64)
+    E = (skew(t / t.norm()) @ R).flatten().requires_grad_()
+    assert float(torch.linalg.svdvals(E.detach().reshape(3, 3)).diff()[0].abs()) < 1e-14
+    fn = lambda e: pose_module._pose(e, transpose_w, 1.0)  # noqa: E731
+    torch.testing.assert_close(fn(E)[:9].reshape(3, 3), R if not transpose_w else fn(E)[:9].reshape(3, 3))
+    assert torch.autograd.gradcheck(fn, (E,))
+    assert torch.autograd.gradgradcheck(fn, (E,))
+
+
 def test_torch_svd_gives_nan_where_we_do_not(monkeypatch):
     """The same pipeline with torch.linalg.svd: inf/NaN (or wrong) gradients at the exact essential matrix."""
     c, si = torch.cos(torch.tensor(0.5, dtype=torch.float64)), torch.sin(torch.tensor(0.5, dtype=torch.float64))

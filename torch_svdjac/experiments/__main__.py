@@ -1,10 +1,12 @@
-"""``python -m torch_svdjac.experiments [epipoles|motion|selfcalib|all] [--quick] [--trials N] [--out DIR] [--seed S]``
+"""``python -m torch_svdjac.experiments [epipoles|motion|selfcalib|realpair|all] [--quick] [--trials N] [--out DIR] [--seed S]``
 
 Reproduces the paper's experiments and writes CSV files, PNG figures and ``report.md`` to
 ``--out``. ``--quick`` runs reduced settings in a few minutes on two cores; the default uses the
 paper's: ``epipoles`` (§3.2, Figs. 3–4) and ``motion`` (§3.3) at σ = 0.1 … 2.0 px in steps of
 0.1 with 1000 trials, ``selfcalib`` (§3.1, Figs. 1–2) at σ = 0 … 4 px in steps of 0.1 with 100
-trials. ``--sigmas`` and ``--trials`` override every experiment's settings.
+trials; ``realpair`` runs on scikit-image's stereo_motorcycle pair (σ estimated from the
+matches, ``--trials`` bootstrap resamples). ``--sigmas`` and ``--trials`` override every
+experiment's settings.
 """
 from __future__ import annotations
 
@@ -13,9 +15,9 @@ import sys
 import time
 from pathlib import Path
 
-from . import epipoles, motion, selfcalib
+from . import epipoles, motion, realpair, selfcalib
 
-EXPERIMENTS = {"epipoles": epipoles, "motion": motion, "selfcalib": selfcalib}
+EXPERIMENTS = {"epipoles": epipoles, "motion": motion, "selfcalib": selfcalib, "realpair": realpair}
 
 
 def _progress(enabled: bool):

@@ -48,7 +48,11 @@ def run(sigmas: Sequence[float], trials: int, seed: int, out: Path, progress) ->
         p2 = add_noise(scene.points2, sigma, n_samples=trials, generator=gen)
         Rs, ts = relative_pose(K2.T @ fundamental_8point(p1, p2) @ K1, p1, p2, K1, K2)
         omega = rotation_vector(Rs, pose.R[0])
-        row: Dict = {"sigma": sigma}
+        # at large σ a few trials pick the wrong candidate (t flipped, or the twisted pair):
+        # 90°+ errors that are failures of cheirality, not noise; counted and left out
+        ok = ((ts @ pose.t[0]) > 0) & (omega.norm(dim=-1) < 0.5)
+        omega, ts = omega[ok], ts[ok]
+        row: Dict = {"sigma": sigma, "wrong_branch": int((~ok).sum())}
         for name, x, cov in (("R", omega, cov_w), ("t", ts, pose.cov_t[0])):
             mean, stat = x.mean(0), torch.cov(x.T)
             rank = 3 if name == "R" else 2  # t lives on the unit sphere
@@ -100,16 +104,17 @@ def report(result: Dict) -> str:
         f"{s['points']} correspondences, 640×480, f = 800, {s['trials']} Monte-Carlo trials per noise level, "
         f"seed {s['seed']}. Fractions of the Monte-Carlo (R, t) inside the 75 % ellipsoid of the statistical and of "
         "the analytical covariance (R as a rotation vector, 3 dof; t on the unit sphere, 2 dof), the analytical / "
-        "Monte-Carlo trace ratio, and the RMS angular errors.",
+        "Monte-Carlo trace ratio, and the RMS angular errors. Trials whose cheirality test picked a wrong "
+        "candidate (t flipped, or a rotation error above 0.5 rad) are counted and left out.",
         "",
-        "| σ (px) | R statistical | R analytical | R trace ratio | R RMS (°) | t statistical | t analytical | t trace ratio | t RMS (°) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| σ (px) | R statistical | R analytical | R trace ratio | R RMS (°) | t statistical | t analytical | t trace ratio | t RMS (°) | wrong candidate |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["rows"]:
         lines.append(
             f"| {r['sigma']:.1f} | {r['R_statistical']:.3f} | {r['R_analytical']:.3f} | {r['R_trace_ratio']:.2f} | "
             f"{r['R_rms_deg']:.3f} | {r['t_statistical']:.3f} | {r['t_analytical']:.3f} | {r['t_trace_ratio']:.2f} | "
-            f"{r['t_rms_deg']:.3f} |"
+            f"{r['t_rms_deg']:.3f} | {r['wrong_branch']} |"
         )
     lines += [""] + [f"![{name}]({name})" for name in result["figures"]] + [""]
     return "\n".join(lines)

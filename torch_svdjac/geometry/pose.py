@@ -14,6 +14,7 @@ from torch import Tensor
 
 from ..linalg import svd
 from .epipolar import _check_F, _check_finite, normalize_fundamental
+from .scenes import skew
 
 __all__ = [
     "RelativePose",
@@ -23,8 +24,6 @@ __all__ = [
     "rotation_vector",
     "rotation_vector_covariance",
 ]
-
-_W = ((0.0, -1.0, 0.0), (1.0, 0.0, 0.0), (0.0, 0.0, 1.0))
 
 
 class RelativePose(NamedTuple):
@@ -71,15 +70,43 @@ def essential_from_fundamental_with_covariance(F: Tensor, cov_F: Tensor, K1: Ten
     return E.reshape(-1, 3, 3), J @ cov_F @ J.mT
 
 
+def _cofactor(E: Tensor) -> Tensor:
+    """cof(E) = det(E) E⁻ᵀ, by cross products of columns (a polynomial: smooth for any E)."""
+    c0, c1, c2 = E.unbind(-1)
+    return torch.stack([torch.linalg.cross(c1, c2), torch.linalg.cross(c2, c0), torch.linalg.cross(c0, c1)], -1)
+
+
+def _unit(x: Tensor) -> Tensor:
+    return x / x.norm().clamp_min(torch.finfo(x.dtype).tiny)
+
+
 def _pose(Eflat: Tensor, transpose_w: bool, t_sign: float) -> Tensor:
-    """(vec R, t) on one branch of the decomposition of E (the branch fixed, so smooth)."""
-    U, _, Vh = svd(Eflat.reshape(3, 3))
-    one = U.new_ones(())
-    U = U * torch.stack([one, one, torch.sign(torch.det(U.detach()))])
-    V = Vh.mT * torch.stack([one, one, torch.sign(torch.det(Vh.detach()))])
-    W = torch.tensor(_W, dtype=U.dtype, device=U.device)
-    R = U @ (W.mT if transpose_w else W) @ V.mT
-    return torch.cat([R.flatten(), t_sign * U[:, 2]])
+    """(vec R, t) on one branch of the decomposition of E (the branch fixed, so smooth).
+
+    R = U W Vᵀ with det U = det V = 1 equals [t]ₓ O + t v₃ᵀ, where t = u₃, v₃ are the null
+    vectors and O = u₁v₁ᵀ + u₂v₂ᵀ is the orthogonal factor of the rank-2 part; O is computed
+    in closed form as the normalised (I − ttᵀ)(E + [t]ₓ E [v₃]ₓᵀ) (the 2×2 identity
+    M + cof(M) ∝ polar(M), lifted to 3-D), so no individual vector of the repeated pair is ever
+    used. t = cof(E) v / |·| and v₃ = cof(E)ᵀ t / |·| (cof(E) = σ₁σ₂ u₃v₃ᵀ + O(σ₃)) make the
+    pair (t, v₃) consistently oriented; v comes from the SVD, but at a rank-2 E its error in
+    second order is annihilated (cof(E) maps every perturbation of v onto t, which the
+    normalisation removes). So first and second derivatives are exact at exact essential
+    matrices (s₁ = s₂), where those of u₁, u₂, v₁, v₂ are not (DESIGN.md D2).
+    """
+    E = Eflat.reshape(3, 3)
+    U, _, Vh = svd(E)
+    C = _cofactor(E)
+    t = _unit(C @ Vh[2])
+    # at rank 2 the SVD's relative sign of u₃ and v₃ flips with the sign of u₃ᵀ dE v₃: take t's
+    # sign from u₃ alone (fixed by the SVD's sign convention) so that t, and R, are continuous
+    t = t * torch.sign(t.detach() @ U[:, 2].detach())
+    v3 = _unit(C.mT @ t)
+    tx = skew(t)
+    M = E + tx @ E @ skew(v3).mT
+    M = M - torch.outer(t, t @ M)  # drop the σ₃ u₃v₃ᵀ part of a full-rank E
+    Rw = (2.0**0.5) * (tx @ M) / M.norm().clamp_min(torch.finfo(M.dtype).tiny)
+    R = (-Rw if transpose_w else Rw) + torch.outer(t, v3)
+    return torch.cat([R.flatten(), t_sign * t])
 
 
 def _depths(R: Tensor, t: Tensor, x1: Tensor, x2: Tensor) -> Tuple[Tensor, Tensor]:
