@@ -225,7 +225,7 @@ def _figures(left, right, p1, p2, res, cloud, summary, out: Path, rng) -> List[s
            title=f"stereo_motorcycle: {summary['inliers']} RANSAC inliers of {summary['matches']} ratio-test matches "
                  "(80 drawn); dashed: epipolar lines of the Sampson-refined F through 8 matches")
     fig.tight_layout()
-    fig.savefig(out / "realpair_matches.png", dpi=110)
+    fig.savefig(out / "realpair_matches.png", dpi=80)
     plt.close(fig)
 
     deg, k = 180 / math.pi, chi2_radius(P_ELLIPSE, 2)
@@ -259,7 +259,7 @@ def _figures(left, right, p1, p2, res, cloud, summary, out: Path, rng) -> List[s
     ax.set(title="residuals of the inliers", xlabel="Sampson distance (px)", ylabel="density")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(out / "realpair_uncertainty.png", dpi=110)
+    fig.savefig(out / "realpair_uncertainty.png", dpi=80)
     plt.close(fig)
     return ["realpair_matches.png", "realpair_uncertainty.png"]
 
