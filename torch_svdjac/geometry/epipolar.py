@@ -82,7 +82,10 @@ def fundamental_8point(points1: Tensor, points2: Tensor, weights: Optional[Tenso
 
     Args:
         points1, points2: ``(B, N, 2)`` pixel correspondences, N ≥ 8.
-        weights: optional ``(B, N)`` per-correspondence weights (e.g. from a network).
+        weights: optional ``(B, N)`` per-correspondence weights (e.g. from a network). They
+            multiply the rows of the design matrix, so the algebraic residuals are weighted
+            by w² and the Hartley normalisation ignores them: kornia's ``find_fundamental(weights=w²)``
+            with unweighted normalisation.
 
     Returns:
         ``F (B, 3, 3)`` with ``x2ᵀ F x1 ≈ 0``.
