@@ -8,7 +8,8 @@ from torch.utils.cpp_extension import BuildExtension, CppExtension
 debug = os.environ.get("SVDJAC_DEBUG", "0") == "1"
 sanitize = os.environ.get("SVDJAC_SANITIZE", "")  # e.g. "address,undefined"
 
-cxx_flags = ["-O0", "-g"] if debug else ["-O3"]
+# Sanitizer builds (scripts/sanitize.sh) use -O1: readable stack traces at usable speed.
+cxx_flags = ["-O0", "-g"] if debug else ["-O1"] if sanitize else ["-O3"]
 link_flags = []
 if sanitize:
     cxx_flags += [f"-fsanitize={sanitize}", "-fno-omit-frame-pointer", "-g"]
