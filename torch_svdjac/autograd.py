@@ -60,7 +60,12 @@ def _forward(A: Tensor, full_matrices: bool):
     # The meta device has no data to check, and a compiled graph must not sync.
     checkable = A.device.type != "meta" and not torch.compiler.is_compiling()
     if checkable and not bool(torch.isfinite(A).all()):
-        raise ValueError("svd(): argument 'A' contains non-finite values (NaN or Inf)")
+        bad = ~torch.isfinite(A).flatten(-2).all(-1)  # (*batch)
+        where = ""
+        if bad.dim() > 0:
+            first = tuple(int(i) for i in bad.nonzero()[0])
+            where = f" in the matrix at batch index ({', '.join(map(str, first))})"
+        raise ValueError(f"svd(): argument 'A' contains non-finite values (NaN or Inf){where}")
     return reference.svd(A, full_matrices)
 
 
@@ -100,7 +105,9 @@ class SVDFunction(torch.autograd.Function):
         U, S, Vh = ctx.saved_tensors
         if _use_kernels(dA, U, S, Vh):
             return _ops.svd_jvp(dA, U, S, Vh, ctx.full_matrices, ctx.tol)
-        return reference.svd_jvp(dA, U, S, Vh, ctx.full_matrices, ctx.tol)
+        # Tangents must have the primal outputs' (contiguous) layout, or forward AD of an input
+        # that requires grad (forward-over-reverse) trips autograd's view-layout assert.
+        return tuple(t.contiguous() for t in reference.svd_jvp(dA, U, S, Vh, ctx.full_matrices, ctx.tol))
 
     @staticmethod
     def vmap(info, in_dims, A, full_matrices, tol):

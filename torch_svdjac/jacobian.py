@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 from typing import NamedTuple, Optional
 
 import torch
@@ -10,7 +11,7 @@ from torch import Tensor
 from . import _ops, reference
 from ._align import align_svd
 from .autograd import _use_kernels
-from .linalg import _check_matrix, _check_tol, svd
+from .linalg import _as_op, _check_matrix, _check_tol, svd
 
 __all__ = ["DEFAULT_MAX_BYTES", "SVDJacobian", "finite_difference_jacobian", "svd_jacobian"]
 
@@ -82,6 +83,8 @@ def svd_jacobian(
     """
     _check_matrix(A, "A", "svd_jacobian")
     tol = _check_tol(degenerate_tol, "svd_jacobian")
+    if isinstance(max_bytes, bool) or not isinstance(max_bytes, numbers.Real) or not max_bytes >= 0:
+        raise TypeError(f"svd_jacobian(): argument 'max_bytes' must be a non-negative number, got {max_bytes!r}")
     nbytes = jacobian_nbytes(A.shape, A.dtype)
     if nbytes > max_bytes:
         *batch, M, N = A.shape
@@ -93,13 +96,14 @@ def svd_jacobian(
             f"more than max_bytes = {_gb(max_bytes)}. Pass a larger max_bytes, split the batch, or use "
             "vector-Jacobian / Jacobian-vector products through torch_svdjac.svd (O(N³) each)."
         )
-    if _use_kernels(A):
-        # Nothing will differentiate the result: skip the autograd.Function around the SVD.
-        U, S, Vh = _ops.svd(A, False)
-        dU, dS, dVh = _ops.svd_jacobian(U, S, Vh, tol)
-    else:
-        U, S, Vh = svd(A, degenerate_tol=tol)
-        dU, dS, dVh = reference.svd_jacobian(U, S, Vh, tol)
+    with _as_op("svd_jacobian"):
+        if _use_kernels(A):
+            # Nothing will differentiate the result: skip the autograd.Function around the SVD.
+            U, S, Vh = _ops.svd(A, False)
+            dU, dS, dVh = _ops.svd_jacobian(U, S, Vh, tol)
+        else:
+            U, S, Vh = svd(A, degenerate_tol=tol)
+            dU, dS, dVh = reference.svd_jacobian(U, S, Vh, tol)
     return SVDJacobian(U, S, Vh, dU, dS, dVh)
 
 
@@ -125,7 +129,7 @@ def finite_difference_jacobian(A: Tensor, *, step: Optional[float] = None) -> SV
         raise ValueError(f"finite_difference_jacobian(): argument 'step' must be a positive number, got {step!r}")
     *batch, M, N = A.shape
     K = min(M, N)
-    with torch.no_grad():
+    with torch.no_grad(), _as_op("finite_difference_jacobian"):
         U, S, Vh = svd(A)
         flat = [t.reshape(-1, *t.shape[len(batch):]) for t in (A, U, S, Vh)]
         eye = torch.eye(M * N, dtype=A.dtype, device=A.device).view(M * N, M, N)

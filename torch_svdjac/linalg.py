@@ -1,7 +1,9 @@
 """Public linear-algebra entry points: argument validation and dispatch."""
 from __future__ import annotations
 
+import contextlib
 import math
+import numbers
 from typing import NamedTuple, Optional
 
 import torch
@@ -40,10 +42,24 @@ def _check_tol(degenerate_tol, op: str) -> Optional[float]:
         return None
     if isinstance(degenerate_tol, Tensor):
         raise TypeError(f"{op}(): argument 'degenerate_tol' must be a Python float or None, not a Tensor")
+    if isinstance(degenerate_tol, bool) or not isinstance(degenerate_tol, numbers.Real):
+        raise TypeError(f"{op}(): argument 'degenerate_tol' must be a Python float or None, got {type(degenerate_tol).__name__}")
     tol = float(degenerate_tol)
     if not (math.isfinite(tol) and tol >= 0.0):
         raise ValueError(f"{op}(): argument 'degenerate_tol' must be a finite number >= 0, got {degenerate_tol!r}")
     return tol
+
+
+@contextlib.contextmanager
+def _as_op(op: str):
+    """Errors raised by the shared svd() path name the function the user called."""
+    try:
+        yield
+    except ValueError as e:
+        msg = str(e)
+        if op != "svd" and msg.startswith("svd(): "):
+            raise ValueError(f"{op}(): {msg[len('svd(): '):]}") from None
+        raise
 
 
 def svd(A: Tensor, full_matrices: bool = False, *, degenerate_tol: Optional[float] = None) -> SVDResult:
@@ -108,4 +124,6 @@ def svdvals(A: Tensor, *, degenerate_tol: Optional[float] = None) -> Tensor:
         tensor([1., 1.], dtype=torch.float64)
     """
     _check_matrix(A, "A", "svdvals")
-    return svd(A, degenerate_tol=degenerate_tol).S
+    _check_tol(degenerate_tol, "svdvals")
+    with _as_op("svdvals"):
+        return svd(A, degenerate_tol=degenerate_tol).S
