@@ -8,7 +8,6 @@ of estimates inside each covariance's 75 % ellipse (k = 1.665; ideally 0.75).
 """
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 from typing import Dict, List, Sequence
 
@@ -17,6 +16,7 @@ import torch
 from ..geometry import add_noise, epipoles_with_covariance, fundamental_8point, fundamental_with_covariance, make_scene
 from ..linalg import svd
 from ..uncertainty import chi2_radius, coverage
+from ._io import pyplot, write_rows
 
 QUICK = {"sigmas": [0.1, 0.5, 1.0, 1.5, 2.0], "trials": 200}
 FULL = {"sigmas": [round(0.1 * i, 1) for i in range(1, 21)], "trials": 1000}
@@ -44,11 +44,7 @@ def run(sigmas: Sequence[float], trials: int, seed: int, out: Path, progress) ->
             row[f"{name}_trace_ratio"] = float(cov.trace() / stat.trace())
             clouds[(name, sigma)] = (px, mean, stat, cov)
         rows.append(row)
-    out.mkdir(parents=True, exist_ok=True)
-    with open(out / "epipoles.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    write_rows(rows, out / "epipoles.csv")
     figures = _figures(rows, clouds, out)
     return {"rows": rows, "figures": figures, "settings": {"trials": trials, "points": N_POINTS, "epipoles": EPIPOLES, "seed": seed}}
 
@@ -61,10 +57,7 @@ def _ellipse(mean, cov, k):
 
 
 def _figures(rows, clouds, out: Path) -> List[str]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     names = []
     sig = [r["sigma"] for r in rows]

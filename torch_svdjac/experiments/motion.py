@@ -9,7 +9,6 @@ ellipsoids (R as a rotation vector, 3 dof; t on the unit sphere, 2 dof) and trac
 """
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 from typing import Dict, List, Sequence
 
@@ -27,6 +26,7 @@ from ..geometry import (
     rotation_vector_covariance,
 )
 from ..uncertainty import coverage
+from ._io import pyplot, write_rows
 
 QUICK = {"sigmas": [0.1, 0.5, 1.0, 1.5, 2.0], "trials": 200}
 FULL = {"sigmas": [round(0.1 * i, 1) for i in range(1, 21)], "trials": 1000}
@@ -62,20 +62,13 @@ def run(sigmas: Sequence[float], trials: int, seed: int, out: Path, progress) ->
         row["R_rms_deg"] = float(omega.norm(dim=-1).pow(2).mean().sqrt().rad2deg())
         row["t_rms_deg"] = float(torch.acos((ts @ pose.t[0]).clamp(-1, 1)).pow(2).mean().sqrt().rad2deg())
         rows.append(row)
-    out.mkdir(parents=True, exist_ok=True)
-    with open(out / "motion.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    write_rows(rows, out / "motion.csv")
     figures = _figures(rows, out)
     return {"rows": rows, "figures": figures, "settings": {"trials": trials, "points": N_POINTS, "seed": seed}}
 
 
 def _figures(rows, out: Path) -> List[str]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     sig = [r["sigma"] for r in rows]
     fig, axes = plt.subplots(1, 3, figsize=(14, 4))

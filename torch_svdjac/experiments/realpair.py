@@ -28,6 +28,7 @@ from ..geometry import (epipoles_on_sphere_with_covariance, essential_from_funda
 from ..geometry.scenes import intrinsics as _K, skew
 from ..uncertainty import chi2_radius, covariance_of, coverage, mahalanobis
 from .epipoles import _ellipse
+from ._io import pyplot
 
 QUICK = {"sigmas": [1.0], "trials": 100}
 FULL = {"sigmas": [1.0], "trials": 1000}
@@ -203,10 +204,7 @@ def run(sigmas: Sequence[float], trials: int, seed: int, out: Path, progress) ->
 
 
 def _figures(left, right, p1, p2, res, cloud, summary, out: Path, rng) -> List[str]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     import numpy as np
 
     h, w = left.shape[:2]

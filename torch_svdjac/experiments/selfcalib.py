@@ -11,7 +11,6 @@ and standard deviation (and median) of the relative errors of fx, fy, cx, cy.
 """
 from __future__ import annotations
 
-import csv
 import math
 from pathlib import Path
 from typing import Dict, List, Sequence
@@ -20,6 +19,7 @@ import torch
 
 from ..geometry import add_noise, fundamental_with_covariance, make_scene, self_calibrate
 from ..geometry.scenes import skew
+from ._io import pyplot, write_rows
 
 QUICK = {"sigmas": [0.0, 0.5, 1.0, 2.0, 4.0], "trials": 30}
 FULL = {"sigmas": [round(0.1 * i, 1) for i in range(41)], "trials": 100}
@@ -80,21 +80,14 @@ def run(sigmas: Sequence[float], trials: int, seed: int, out: Path, progress) ->
                 row[f"{name}_{mode}_std"] = float(err[:, j].std())
                 row[f"{name}_{mode}_median"] = float(err[:, j].median())
         rows.append(row)
-    out.mkdir(parents=True, exist_ok=True)
-    with open(out / "selfcalib.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    write_rows(rows, out / "selfcalib.csv")
     figures = _figures(rows, out)
     settings = {"trials": trials, "points": N_POINTS, "rotation_deg": ROTATION_DEG, "seed": seed}
     return {"rows": rows, "figures": figures, "settings": settings}
 
 
 def _figures(rows, out: Path) -> List[str]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     names = []
     sig = [r["sigma"] for r in rows]
