@@ -130,6 +130,8 @@ def test_rotation_vector_round_trip_and_covariance(gen):
     torch.testing.assert_close(got, cov_w, atol=1e-20, rtol=1e-10)
     with pytest.raises(ValueError, match="'R' and 'cov_R'"):
         rotation_vector_covariance(R_ref, torch.eye(9))
+    with pytest.raises(ValueError, match="'R' and 'R_ref'"):
+        rotation_vector(R_ref, torch.eye(2))
 
 
 def test_bad_input():
@@ -145,6 +147,9 @@ def test_bad_input():
     bad[0, 2, 1] = float("inf")
     with pytest.raises(ValueError, match="'points2' has non-finite values at batch index 0"):
         motion_with_covariance(E, C, p, bad, s.K1, s.K2)
+    rank1 = torch.outer(torch.tensor([1.0, 2, 3]), torch.tensor([0.5, -1, 2])).double()[None]
+    with pytest.raises(ValueError, match="'E' has rank below 2 at batch index 0"):
+        relative_pose(rank1, p, p, s.K1, s.K2)
     with pytest.raises(ValueError, match="'points1' and 'points2'"):
         relative_pose(E, p, p[:, :5], s.K1, s.K2)
     with pytest.raises(ValueError, match="'K2'"):

@@ -176,6 +176,14 @@ def _check_pose_inputs(E, points1, points2, op):
         raise ValueError(f"{op}(): cheirality needs at least one correspondence")
     for name, t in (("E", E), ("points1", points1), ("points2", points2)):
         _check_finite(t, name, op)
+    # the pose needs the rank-2 part of E: s_2 well above rounding relative to s_1
+    S = torch.linalg.svdvals(E.detach())
+    low = S[:, 1] <= 1e3 * torch.finfo(E.dtype).eps * S[:, 0]
+    if bool(low.any()):
+        raise ValueError(
+            f"{op}(): argument 'E' has rank below 2 at batch index {int(low.nonzero()[0, 0])} (singular values "
+            f"{[round(float(x), 6) for x in S[int(low.nonzero()[0, 0])]]}): no relative pose"
+        )
 
 
 def motion_with_covariance(E: Tensor, cov_E: Tensor, points1: Tensor, points2: Tensor, K1: Tensor, K2: Tensor) -> RelativePose:
@@ -236,6 +244,10 @@ def rotation_vector(R: Tensor, R_ref: Tensor) -> Tensor:
         >>> rotation_vector(torch.linalg.matrix_exp(skew(w)), torch.eye(3, dtype=torch.float64))
         tensor([ 0.1000, -0.2000,  0.3000], dtype=torch.float64)
     """
+    if R.shape[-2:] != (3, 3) or R_ref.shape[-2:] != (3, 3):
+        raise ValueError(
+            f"rotation_vector(): arguments 'R' and 'R_ref' must have shapes (*, 3, 3), got {tuple(R.shape)} and {tuple(R_ref.shape)}"
+        )
     D = R @ R_ref.mT
     cos = ((D.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
     angle = torch.acos(cos)
