@@ -66,6 +66,28 @@ def test_noise_free_recovery_general_intrinsics():
     assert float(((params(got) - params(K)).abs() / params(K)).max()) < 1e-6
 
 
+def test_noisy_problems_stay_plausible():
+    """15 points per displacement at σ = 4 px: without the box of plausible intrinsics some
+    problems run off to |K| ~ 1e10 (the residuals flatten out as K grows); with it every
+    estimate stays finite, inside the box, in both modes."""
+    from torch_svdjac.experiments import selfcalib as sc
+
+    gen = torch.Generator().manual_seed(5)
+    F_t, C_t = [], []
+    for R, t in sc._motions():
+        ss = [make_scene(n_points=15, R=R, t=t, K=sc._intrinsics(), generator=gen) for _ in range(60)]
+        F, C = fundamental_with_covariance(torch.stack([add_noise(s.points1, 4.0, generator=gen) for s in ss]),
+                                           torch.stack([add_noise(s.points2, 4.0, generator=gen) for s in ss]), sigma=4.0)
+        F_t.append(F)
+        C_t.append(C)
+    Fs, covs = torch.stack(F_t, 1), torch.stack(C_t, 1)
+    for cov in (covs, None):
+        p = params(self_calibrate(Fs, cov, image_size=(640, 480)))
+        assert bool(torch.isfinite(p).all())
+        assert bool(((p[:, :2] > 0.05 * 640) & (p[:, :2] < 20 * 640)).all())
+        assert bool(((p[:, 2] > -640) & (p[:, 2] < 1280) & (p[:, 3] > -480) & (p[:, 3] < 960)).all())
+
+
 def test_bad_input():
     F = torch.eye(3, dtype=torch.float64)[None]
     with pytest.raises(ValueError, match="'Fs' must have shape"):

@@ -39,6 +39,14 @@ def _residuals_one(Fflat: Tensor, A: Tensor) -> Tensor:
     return torch.stack([rho1 - rho2, rho2 - rho3, rho1 - rho3])
 
 
+def _plausible(theta: Tensor, aspect: float) -> Tensor:
+    """(B,) whether theta = (fx, fy, cx, cy) / width has focal lengths of 0.05–20 image widths and
+    the principal point within one image size of the image."""
+    f, c = theta[:, :2], theta[:, 2:]
+    lo = torch.tensor([-1.0, -aspect], dtype=theta.dtype)
+    return ((f > 0.05) & (f < 20)).all(-1) & ((c > lo) & (c < 2 * -lo)).all(-1) & torch.isfinite(theta).all(-1)
+
+
 def kruppa_residuals(F: Tensor, K: Tensor) -> Tensor:
     r"""The simplified Kruppa residuals ``(B, 3)`` of fundamental matrices ``F (B, 3, 3)`` for
     intrinsics ``K (B, 3, 3)`` or ``(3, 3)`` (the same camera in both views). Zero for the true
@@ -68,7 +76,9 @@ def self_calibrate(
     r"""Intrinsics ``K (B, 3, 3)`` (zero skew: fx, fy, cx, cy) from P ≥ 2 fundamental matrices
     per problem, minimising the Kruppa residuals — weighted by their inverse variances
     ``1 / (∂π/∂F Λ_F ∂π/∂Fᵀ)`` (Eq. 12) when ``cov_Fs`` is given, unweighted otherwise — by a
-    Levenberg–Marquardt iteration run on all B problems at once.
+    Levenberg–Marquardt iteration run on all B problems at once. Steps are confined to plausible
+    intrinsics (focal lengths 0.05–20 image widths, principal point within one image size of the
+    image): the residuals flatten out as K grows, and noisy problems would otherwise diverge.
 
     Args:
         Fs: ``(B, P, 3, 3)`` fundamental matrices of P displacements of one camera.
@@ -99,6 +109,7 @@ def self_calibrate(
         A0 = init.expand(B, 3, 3)
         theta = torch.stack([A0[:, 0, 0], A0[:, 1, 1], A0[:, 0, 2], A0[:, 1, 2]], -1) / scale
     theta = theta.clone()
+    aspect = height / width
     Fflat = Fs.flatten(-2)  # (B, P, 9)
 
     def residuals(th: Tensor, Fb: Tensor) -> Tensor:  # (4,), (P, 9) -> (3P,)
@@ -124,7 +135,10 @@ def self_calibrate(
             step = torch.linalg.solve(H + lam[:, None, None] * torch.diag_embed(H.diagonal(dim1=-2, dim2=-1) + 1e-12), -g).squeeze(-1)
             trial = theta + step
             r_new = batched_r(trial, Fflat) * w
-            better = (r_new * r_new).sum(-1) < cost
+            # The residuals tend to a limit as K grows (they are ratios of quadratic forms in
+            # ω = A Aᵀ), so a noisy problem can run off to infinity: steps that leave the box
+            # of plausible intrinsics are rejected like steps that do not lower the cost.
+            better = ((r_new * r_new).sum(-1) < cost) & (_plausible(trial, aspect) | ~_plausible(theta, aspect))
             theta = torch.where(better[:, None], trial, theta)
             lam = torch.where(better, lam / 10, lam * 10).clamp(1e-12, 1e12)
             # done when every problem has stopped moving (relative step) or stopped improving
