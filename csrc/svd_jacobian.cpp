@@ -26,32 +26,42 @@ namespace {
 using at::Tensor;
 
 
+// acc[j] = sum_m coef[m] R[m, c + j] for j < B: B accumulators held in registers across m.
+template <int B, typename scalar_t>
+SVDJAC_INLINE void accumulate(scalar_t* __restrict__ o, const scalar_t* __restrict__ coef,
+                              const scalar_t* __restrict__ R, int64_t cols, int64_t K) {
+  scalar_t acc[B] = {};
+  for (int64_t m = 0; m < K; ++m) {
+    const scalar_t cm = coef[m];
+    const scalar_t* __restrict__ row = R + m * cols;
+    for (int j = 0; j < B; ++j) acc[j] += cm * row[j];
+  }
+  for (int j = 0; j < B; ++j) o[j] = acc[j];
+}
+
 // out[r, c] = sum_m L[r, m] (w[m] - rho) R[m, c] + delta_rc rho, with L[r, m] at
-// L[r * l_row + m * l_col], R row-major (K, cols), w[m] at w[m * w_stride]. If symmetric
-// (L = R^T), only c >= r is computed and mirrored.
+// L[r * l_row + m * l_col], R row-major (K, cols), w[m] at w[m * w_stride]; coef is scratch of
+// K entries. If symmetric (L = R^T), columns below the diagonal are skipped (in steps of 8 for
+// wide tables) and mirrored.
 template <typename scalar_t>
 SVDJAC_INLINE void table(scalar_t* __restrict__ out, int64_t rows, const scalar_t* __restrict__ L,
                       int64_t l_row, int64_t l_col, const scalar_t* __restrict__ R, int64_t cols,
                       const scalar_t* __restrict__ w, int64_t w_stride, int64_t K, scalar_t rho,
-                      bool symmetric) {
-  constexpr int64_t kBlock = 8;  // output columns accumulated in registers across m
+                      bool symmetric, scalar_t* __restrict__ coef) {
   for (int64_t r = 0; r < rows; ++r) {
-    const int64_t c0 = symmetric ? r : 0;
     scalar_t* __restrict__ o = out + r * cols;
-    int64_t c = c0;
-    for (; c + kBlock <= cols; c += kBlock) {
-      scalar_t acc[kBlock] = {};
-      for (int64_t m = 0; m < K; ++m) {
-        const scalar_t coef = L[r * l_row + m * l_col] * (w[m * w_stride] - rho);
-        const scalar_t* __restrict__ row = R + m * cols + c;
-        for (int64_t j = 0; j < kBlock; ++j) acc[j] += coef * row[j];
+    if (cols < 8) {  // tiny (e.g. the unrolled 3 x 3 kernels): no scratch round trip
+      for (int64_t c = symmetric ? r : 0; c < cols; ++c) {
+        scalar_t acc = scalar_t(0);
+        for (int64_t m = 0; m < K; ++m) acc += L[r * l_row + m * l_col] * (w[m * w_stride] - rho) * R[m * cols + c];
+        o[c] = acc;
       }
-      for (int64_t j = 0; j < kBlock; ++j) o[c + j] = acc[j];
-    }
-    for (; c < cols; ++c) {
-      scalar_t acc = scalar_t(0);
-      for (int64_t m = 0; m < K; ++m) acc += L[r * l_row + m * l_col] * (w[m * w_stride] - rho) * R[m * cols + c];
-      o[c] = acc;
+    } else {
+      for (int64_t m = 0; m < K; ++m) coef[m] = L[r * l_row + m * l_col] * (w[m * w_stride] - rho);
+      int64_t c = symmetric ? r / 8 * 8 : 0;
+      for (; c + 32 <= cols; c += 32) accumulate<32>(o + c, coef, R + c, cols, K);
+      for (; c + 8 <= cols; c += 8) accumulate<8>(o + c, coef, R + c, cols, K);
+      for (; c < cols; ++c) accumulate<1>(o + c, coef, R + c, cols, K);
     }
     if (rho != scalar_t(0)) o[r] += rho;
   }
@@ -92,9 +102,11 @@ class JacobianKernel {
 
   // Scratch for one matrix: Ut (K, M), C+/2 and C-/2 (K, K), rho_u, rho_v (K), and the
   // tables X1 (K, M, M), Y1 (K, M, N), Y2 (K, N, N).
+  // The last K entries are the coefficient scratch of tables().
   int64_t scratch_size() const {
-    return K_ * M_ + 2 * K_ * K_ + 2 * K_ + K_ * (M_ * M_ + M_ * N_ + N_ * N_);
+    return K_ * M_ + 2 * K_ * K_ + 2 * K_ + K_ * (M_ * M_ + M_ * N_ + N_ * N_) + K_;
   }
+  int64_t k() const { return K_; }
 
   // Ut and the coupling of D2 with the tolerance of D8.
   SVDJAC_INLINE void prepare(const Matrix<scalar_t>& x, scalar_t* scratch) const {
@@ -118,37 +130,17 @@ class JacobianKernel {
   }
 
   // The tables X1, Y1, Y2 for k in [k0, k1) (after prepare).
-  SVDJAC_INLINE void tables(const Matrix<scalar_t>& x, scalar_t* scratch, int64_t k0, int64_t k1) const {
+  // coef: scratch of K entries, one per concurrent caller.
+  SVDJAC_INLINE void tables(const Matrix<scalar_t>& x, scalar_t* scratch, int64_t k0, int64_t k1,
+                            scalar_t* coef) const {
     const int64_t M = MC ? MC : M_, N = NC ? NC : N_, K = MC && NC ? std::min(MC, NC) : K_;
     Layout p = layout(scratch);
     for (int64_t k = k0; k < k1; ++k) {
       // U_am is U[a * K + m]; V_bm is Vh[m * N + b].
-      table(p.X1 + k * M * M, M, x.U, K, 1, p.Ut, M, p.cp + k, K, K, p.rho_u[k], true);
-      table(p.Y1 + k * M * N, M, x.U, K, 1, x.Vh, N, p.cm + k, K, K, scalar_t(0), false);
-      table(p.Y2 + k * N * N, N, x.Vh, 1, N, x.Vh, N, p.cp + k, K, K, p.rho_v[k], true);
+      table(p.X1 + k * M * M, M, x.U, K, 1, p.Ut, M, p.cp + k, K, K, p.rho_u[k], true, coef);
+      table(p.Y1 + k * M * N, M, x.U, K, 1, x.Vh, N, p.cm + k, K, K, scalar_t(0), false, coef);
+      table(p.Y2 + k * N * N, N, x.Vh, 1, N, x.Vh, N, p.cp + k, K, K, p.rho_v[k], true, coef);
     }
-  }
-
-  // The same tables as tables(x, scratch, 0, K) for one large matrix, as three BLAS GEMMs:
-  // X1 = (U * w_u[k]) U^T, Y1 = (U * C-[:, k]/2) V^T, Y2 = (V * w_v[k]) V^T stacked over k
-  // (w[k][m] = C+[m, k]/2 - rho_k), then + rho_k on the diagonals (after prepare).
-  void blas_tables(const Matrix<scalar_t>& x, scalar_t* scratch) const {
-    const int64_t M = M_, N = N_, K = K_;
-    Layout p = layout(scratch);
-    at::AutoDispatchBelowADInplaceOrView guard;
-    const auto opts = at::TensorOptions().dtype(c10::CppTypeToScalarType<scalar_t>::value);
-    auto wrap = [&](const scalar_t* ptr, at::IntArrayRef shape) {
-      return at::from_blob(const_cast<scalar_t*>(ptr), shape, opts);
-    };
-    const at::Tensor U = wrap(x.U, {M, K}), Vh = wrap(x.Vh, {K, N}), V = Vh.t();
-    const at::Tensor cpT = wrap(p.cp, {K, K}).t(), cmT = wrap(p.cm, {K, K}).t();  // [k][m]
-    const at::Tensor ru = wrap(p.rho_u, {K}), rv = wrap(p.rho_v, {K});
-    at::Tensor X1 = wrap(p.X1, {K, M, M}), Y1 = wrap(p.Y1, {K, M, N}), Y2 = wrap(p.Y2, {K, N, N});
-    X1.copy_(at::matmul(U.unsqueeze(0) * (cpT - ru.unsqueeze(1)).unsqueeze(1), U.t()));
-    Y1.copy_(at::matmul(U.unsqueeze(0) * cmT.unsqueeze(1), Vh));
-    Y2.copy_(at::matmul(V.unsqueeze(0) * (cpT - rv.unsqueeze(1)).unsqueeze(1), Vh));
-    X1.diagonal(0, 1, 2).add_(ru.unsqueeze(1));
-    Y2.diagonal(0, 1, 2).add_(rv.unsqueeze(1));
   }
 
   // Fills output rows t in [t0, t1): t < M are rows a of dU, t >= M rows b = t - M of dVh;
@@ -209,7 +201,7 @@ SVDJAC_HOT void jacobian_matrices(const Kernel& kernel, const scalar_t* U,
     const Matrix<scalar_t> x{U + m * M * K,         S + m * K,         Vh + m * K * N,
                              dU + m * M * K * M * N, dS + m * K * M * N, dVh + m * K * N * M * N};
     kernel.prepare(x, scratch);
-    kernel.tables(x, scratch, 0, K);
+    kernel.tables(x, scratch, 0, K, scratch + kernel.scratch_size() - kernel.k());
     kernel.fill(x, scratch, 0, kernel.rows());
   }
 }
@@ -217,7 +209,8 @@ SVDJAC_HOT void jacobian_matrices(const Kernel& kernel, const scalar_t* U,
 template <typename scalar_t, typename Kernel>
 SVDJAC_HOT void jacobian_tables(const Kernel& kernel, const Matrix<scalar_t>& x,
                                 scalar_t* scratch, int64_t k0, int64_t k1) {
-  kernel.tables(x, scratch, k0, k1);
+  std::vector<scalar_t> coef(kernel.k());
+  kernel.tables(x, scratch, k0, k1, coef.data());
 }
 
 template <typename scalar_t, typename Kernel>
@@ -262,18 +255,13 @@ std::tuple<Tensor, Tensor, Tensor> svd_jacobian(const Tensor& U_in, const Tensor
                                         scratch.data());
           });
         } else {
-          // One (large) matrix: the tables by BLAS (or, when small, parallel over k), then
-          // the fill parallel over rows.
+          // One (large) matrix: the tables parallel over k, then the fill parallel over rows.
           std::vector<scalar_t> scratch(kernel.scratch_size());
           const Matrix<scalar_t> x{u, sv, vh, du, ds, dvh};
           kernel.prepare(x, scratch.data());
-          if (K >= 32) {  // below, the loops beat the ATen call overhead
-            kernel.blas_tables(x, scratch.data());
-          } else {
-            at::parallel_for(0, K, 1, [&](int64_t k0, int64_t k1) {
-              jacobian_tables<scalar_t>(kernel, x, scratch.data(), k0, k1);
-            });
-          }
+          at::parallel_for(0, K, 1, [&](int64_t k0, int64_t k1) {
+            jacobian_tables<scalar_t>(kernel, x, scratch.data(), k0, k1);
+          });
           at::parallel_for(0, kernel.rows(), 1, [&](int64_t t0, int64_t t1) {
             jacobian_fill<scalar_t>(kernel, x, scratch.data(), t0, t1);
           });

@@ -75,7 +75,7 @@ def test_opcheck(gen):
 
 
 def test_bit_identical_across_thread_counts(gen):
-    single = torch.randn(40, 36, generator=gen, dtype=torch.float64)  # one matrix with K >= 32: the BLAS tables
+    single = torch.randn(40, 36, generator=gen, dtype=torch.float64)  # one matrix with K >= 32: tables parallel over k
     for A in (torch.randn(500, 3, 3, generator=gen, dtype=torch.float64), torch.randn(20, 10, 10, generator=gen, dtype=torch.float64), single):
         outs = []
         for threads in (1, 2):
