@@ -5,8 +5,10 @@
 #include <cstdint>
 
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
-// Hot drivers get an AVX2/FMA clone chosen at load time (the default clone runs anywhere);
-// the loops they call are inlined into each clone.
+// Hot drivers get "avx2" and "fma" clones chosen at load time (the default clone runs
+// anywhere); the loops they call are inlined into each clone. GCC makes one clone per string,
+// so on AVX2 machines the avx2 clone, without FMA contraction, runs ("arch=x86-64-v3" would
+// combine both; it measured no faster here).
 #define SVDJAC_HOT __attribute__((target_clones("avx2,fma", "default")))
 #define SVDJAC_INLINE inline __attribute__((always_inline))
 #else

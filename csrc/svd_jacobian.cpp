@@ -9,11 +9,11 @@
 //   dU[a,k,i,j]  = X1[k,a,i] V_jk + U_ik Y1[k,a,j]
 //   dVh[k,b,i,j] = X2[k,b,i] V_jk + U_ik Y2[k,b,j]
 //   dS[k,i,j]    = U_ik V_jk                                          (D1)
-// X1 and Y2 are symmetric in their last two indices and X2 is Y1 transposed, so the tables
-// cost K^2 (M + N)^2 / 2 multiply-adds; the fill writes the O(K M N (M + N)) answer once.
+// X1 and Y2 are symmetric in their last two indices (the loops skip most of the lower half)
+// and X2 is Y1 transposed, so the tables cost about K^2 (M + N)^2 / 2 multiply-adds; the fill
+// writes the O(K M N (M + N)) answer once.
 // Every element is computed by the same instructions whatever the batch split, so results
 // do not depend on the thread count.
-#include <limits>
 #include <vector>
 
 #include "common.h"
@@ -100,13 +100,13 @@ class JacobianKernel {
   JacobianKernel(int64_t M, int64_t N, int64_t K, std::optional<double> tol)
       : M_(MC ? MC : M), N_(NC ? NC : N), K_(MC && NC ? std::min(MC, NC) : K), tol_(tol) {}
 
-  // Scratch for one matrix: Ut (K, M), C+/2 and C-/2 (K, K), rho_u, rho_v (K), and the
-  // tables X1 (K, M, M), Y1 (K, M, N), Y2 (K, N, N).
-  // The last K entries are the coefficient scratch of tables().
+  // Scratch for one matrix: Ut (K, M), C+/2 and C-/2 (K, K), rho_u, rho_v (K), the
+  // tables X1 (K, M, M), Y1 (K, M, N), Y2 (K, N, N), and K coefficients for tables().
   int64_t scratch_size() const {
     return K_ * M_ + 2 * K_ * K_ + 2 * K_ + K_ * (M_ * M_ + M_ * N_ + N_ * N_) + K_;
   }
   int64_t k() const { return K_; }
+  scalar_t* coef(scalar_t* scratch) const { return layout(scratch).coef; }
 
   // Ut and the coupling of D2 with the tolerance of D8.
   SVDJAC_INLINE void prepare(const Matrix<scalar_t>& x, scalar_t* scratch) const {
@@ -172,7 +172,7 @@ class JacobianKernel {
 
  private:
   struct Layout {
-    scalar_t *Ut, *cp, *cm, *rho_u, *rho_v, *X1, *Y1, *Y2;
+    scalar_t *Ut, *cp, *cm, *rho_u, *rho_v, *X1, *Y1, *Y2, *coef;
   };
   Layout layout(scalar_t* s) const {
     Layout p;
@@ -184,13 +184,14 @@ class JacobianKernel {
     p.X1 = p.rho_v + K_;
     p.Y1 = p.X1 + K_ * M_ * M_;
     p.Y2 = p.Y1 + K_ * M_ * N_;
+    p.coef = p.Y2 + K_ * N_ * N_;
     return p;
   }
   int64_t M_, N_, K_;
   std::optional<double> tol_;
 };
 
-// Drivers (one AVX2 clone each): whole matrices [m0, m1) of a batch; the tables of one
+// Drivers (SVDJAC_HOT clones each): whole matrices [m0, m1) of a batch; the tables of one
 // matrix for k in [k0, k1); the output rows [t0, t1) of one matrix.
 template <typename scalar_t, typename Kernel>
 SVDJAC_HOT void jacobian_matrices(const Kernel& kernel, const scalar_t* U,
@@ -201,7 +202,7 @@ SVDJAC_HOT void jacobian_matrices(const Kernel& kernel, const scalar_t* U,
     const Matrix<scalar_t> x{U + m * M * K,         S + m * K,         Vh + m * K * N,
                              dU + m * M * K * M * N, dS + m * K * M * N, dVh + m * K * N * M * N};
     kernel.prepare(x, scratch);
-    kernel.tables(x, scratch, 0, K, scratch + kernel.scratch_size() - kernel.k());
+    kernel.tables(x, scratch, 0, K, kernel.coef(scratch));
     kernel.fill(x, scratch, 0, kernel.rows());
   }
 }
@@ -209,7 +210,7 @@ SVDJAC_HOT void jacobian_matrices(const Kernel& kernel, const scalar_t* U,
 template <typename scalar_t, typename Kernel>
 SVDJAC_HOT void jacobian_tables(const Kernel& kernel, const Matrix<scalar_t>& x,
                                 scalar_t* scratch, int64_t k0, int64_t k1) {
-  std::vector<scalar_t> coef(kernel.k());
+  std::vector<scalar_t> coef(kernel.k());  // tasks share the scratch: one coefficient row each
   kernel.tables(x, scratch, k0, k1, coef.data());
 }
 
