@@ -42,7 +42,7 @@ def test_heads_gradcheck_at_exact_essential(data):
     """Noise-free points make E = K2ᵀ F K1 exactly essential (s_1 = s_2): every output passes
     gradcheck, cov_R and cov_t included — second derivatives through the repeated pair, exact
     because the pose is computed from the null vectors and the closed-form orthogonal factor
-    (pose._pose), never from the pair's individual singular vectors."""
+    (pose._candidates), never from the pair's individual singular vectors."""
     s, noisy1, w = data
     args = inputs(s, noisy1, w, exact=True)
     assert gradcheck(FundamentalCovarianceHead(0.5), *args)

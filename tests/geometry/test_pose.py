@@ -69,7 +69,7 @@ def test_pose_second_derivatives_exact_at_exact_essential(transpose_w):
     t = torch.randn(3, generator=g, dtype=torch.float64)
     E = (skew(t / t.norm()) @ R).flatten().requires_grad_()
     assert float(torch.linalg.svdvals(E.detach().reshape(3, 3)).diff()[0].abs()) < 1e-14
-    fn = lambda e: pose_module._pose(e, transpose_w, 1.0)  # noqa: E731
+    fn = lambda e: pose_module._candidates(e)[2 * int(transpose_w)]  # noqa: E731
     torch.testing.assert_close(fn(E)[:9].reshape(3, 3), R if not transpose_w else fn(E)[:9].reshape(3, 3))
     assert torch.autograd.gradcheck(fn, (E,))
     assert torch.autograd.gradgradcheck(fn, (E,))
@@ -80,9 +80,9 @@ def test_torch_svd_gives_nan_where_we_do_not(monkeypatch):
     c, si = torch.cos(torch.tensor(0.5, dtype=torch.float64)), torch.sin(torch.tensor(0.5, dtype=torch.float64))
     R = torch.tensor([[1.0, 0, 0], [0, c, -si], [0, si, c]], dtype=torch.float64)
     E = (torch_svdjac.geometry.scenes.skew(torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)) @ R).flatten().requires_grad_()
-    (ours,) = torch.autograd.grad(pose_module._pose(E, False, 1.0).sum(), E)
+    (ours,) = torch.autograd.grad(pose_module._candidates(E)[0].sum(), E)
     monkeypatch.setattr(pose_module, "svd", lambda A: torch_svd(A))
-    (theirs,) = torch.autograd.grad(pose_module._pose(E, False, 1.0).sum(), E)
+    (theirs,) = torch.autograd.grad(pose_module._candidates(E)[0].sum(), E)
     assert bool(torch.isfinite(ours).all())
     assert not bool(torch.isfinite(theirs).all())
 

@@ -1,9 +1,10 @@
 """Essential matrix and relative pose (R, t) with first-order covariances (paper §3.3).
 
 E = K2ᵀ F K1 = [t]ₓ R (kornia's convention): t = ±U[:, 2] and R = U W Vᵀ or U Wᵀ Vᵀ of the
-SVD of E with det(U) = det(V) = +1, the candidate chosen by cheirality. E has s_1 = s_2, where
-torch.linalg.svd's derivatives are inf/NaN; through :func:`torch_svdjac.svd` they are exact
-for R and t (both are invariant to rotations inside the repeated pair).
+SVD of E with det(U) = det(V) = +1, the candidate chosen by cheirality, all batched. E has
+s_1 = s_2, where torch.linalg.svd's derivatives are inf/NaN; here R and t are computed from the
+null vectors and a closed-form orthogonal factor (:func:`_candidates`), so their first and
+second derivatives are exact there.
 """
 from __future__ import annotations
 
@@ -80,18 +81,20 @@ def _unit(x: Tensor) -> Tensor:
     return x / x.norm().clamp_min(torch.finfo(x.dtype).tiny)
 
 
-def _pose(Eflat: Tensor, transpose_w: bool, t_sign: float) -> Tensor:
-    """(vec R, t) on one branch of the decomposition of E (the branch fixed, so smooth).
+def _candidates(Eflat: Tensor) -> Tensor:
+    """The four decompositions of E, rows ``(vec R, t)`` ``(4, 12)``: ``(U W Vᵀ, t)``,
+    ``(U W Vᵀ, −t)``, ``(U Wᵀ Vᵀ, t)``, ``(U Wᵀ Vᵀ, −t)``, each a smooth function of E.
 
     R = U W Vᵀ with det U = det V = 1 equals [t]ₓ O + t v₃ᵀ, where t = u₃, v₃ are the null
     vectors and O = u₁v₁ᵀ + u₂v₂ᵀ is the orthogonal factor of the rank-2 part; O is computed
     in closed form as the normalised (I − ttᵀ)(E + [t]ₓ E [v₃]ₓᵀ) (the 2×2 identity
     M + cof(M) ∝ polar(M), lifted to 3-D), so no individual vector of the repeated pair is ever
-    used. t = cof(E) v / |·| and v₃ = cof(E)ᵀ t / |·| (cof(E) = σ₁σ₂ u₃v₃ᵀ + O(σ₃)) make the
-    pair (t, v₃) consistently oriented; v comes from the SVD, but at a rank-2 E its error in
-    second order is annihilated (cof(E) maps every perturbation of v onto t, which the
-    normalisation removes). So first and second derivatives are exact at exact essential
-    matrices (s₁ = s₂), where those of u₁, u₂, v₁, v₂ are not (DESIGN.md D2).
+    used; U Wᵀ Vᵀ = −[t]ₓ O + t v₃ᵀ. t = cof(E) v / |·| and v₃ = cof(E)ᵀ t / |·|
+    (cof(E) = σ₁σ₂ u₃v₃ᵀ + O(σ₃)) make the pair (t, v₃) consistently oriented; v comes from
+    the SVD, but at a rank-2 E its error in second order is annihilated (cof(E) maps every
+    perturbation of v onto t, which the normalisation removes). So first and second
+    derivatives are exact at exact essential matrices (s₁ = s₂), where those of u₁, u₂, v₁, v₂
+    are not (DESIGN.md D2).
     """
     E = Eflat.reshape(3, 3)
     U, _, Vh = svd(E)
@@ -104,40 +107,40 @@ def _pose(Eflat: Tensor, transpose_w: bool, t_sign: float) -> Tensor:
     tx = skew(t)
     M = E + tx @ E @ skew(v3).mT
     M = M - torch.outer(t, t @ M)  # drop the σ₃ u₃v₃ᵀ part of a full-rank E
-    Rw = (2.0**0.5) * (tx @ M) / M.norm().clamp_min(torch.finfo(M.dtype).tiny)
-    R = (-Rw if transpose_w else Rw) + torch.outer(t, v3)
-    return torch.cat([R.flatten(), t_sign * t])
+    Rw = ((2.0**0.5) * (tx @ M) / M.norm().clamp_min(torch.finfo(M.dtype).tiny)).flatten()
+    tv = torch.outer(t, v3).flatten()
+    return torch.stack([torch.cat([Rw + tv, t]), torch.cat([Rw + tv, -t]),
+                        torch.cat([tv - Rw, t]), torch.cat([tv - Rw, -t])])
 
 
-def _depths(R: Tensor, t: Tensor, x1: Tensor, x2: Tensor) -> Tuple[Tensor, Tensor]:
-    """Depths of the midpoint triangulation of normalised rays x1, x2 (N, 3) in both cameras."""
-    # z1 x1 and z2 x2 with z2 x2 = R (z1 x1) + t: least squares in (z1, z2)
-    a = x1 @ R.mT  # R x1
-    A = torch.stack([a, -x2], -1)  # (N, 3, 2)
-    z = torch.linalg.lstsq(A, -t.expand(x1.shape[0], 3).unsqueeze(-1)).solution.squeeze(-1)
-    return z[:, 0], z[:, 1]
+def _cheirality(candidates: Tensor, x1: Tensor, x2: Tensor) -> Tensor:
+    """``(B,)`` index of the candidate (of ``(B, 4, 12)``) with the most normalised rays
+    ``x1, x2 (B, N, 3)`` triangulated in front of both cameras (the first, on ties).
+
+    Which of U W Vᵀ and U Wᵀ Vᵀ is right depends on the basis the SVD picked for the repeated
+    pair (a reflection there swaps them), so the choice is made again for every E.
+    """
+    R, t = candidates[..., :9].unflatten(-1, (3, 3)), candidates[..., 9:, None]  # (B, 4, 3, 3), (B, 4, 3, 1)
+    a = R @ x1.mT.unsqueeze(1)  # R x1: (B, 4, 3, N)
+    b = x2.mT.unsqueeze(1)  # (B, 1, 3, N)
+    # z2 x2 = z1 R x1 + t in least squares: the normal equations' 2×2 system has a determinant
+    # >= 0, so the depths' signs are those of the numerators of Cramer's rule
+    aa, ab, bb = (a * a).sum(-2), (a * b).sum(-2), (b * b).sum(-2)
+    at, bt = (a * t).sum(-2), (b * t).sum(-2)
+    z1, z2 = ab * bt - bb * at, aa * bt - ab * at
+    return ((z1 > 0) & (z2 > 0)).sum(-1).argmax(-1)
 
 
 def _rays(points: Tensor, K: Tensor) -> Tensor:
-    return torch.cat([points, torch.ones_like(points[:, :1])], -1) @ torch.linalg.inv(K).mT
+    """Normalised camera rays ``(B, N, 3)`` of pixels ``(B, N, 2)`` for ``K (B, 3, 3)``."""
+    return torch.cat([points, torch.ones_like(points[..., :1])], -1) @ torch.linalg.inv(K).mT
 
 
-def _branch(Eflat: Tensor, x1: Tensor, x2: Tensor) -> Tuple[bool, float]:
-    """The candidate (U Wᵀ Vᵀ or U W Vᵀ, ±U[:, 2]) with most points in front of both cameras.
-
-    Which of U W Vᵀ and U Wᵀ Vᵀ is the right rotation depends on the basis the SVD picked for
-    the repeated pair (a reflection there swaps them), so the choice is made again for every E.
-    """
-    best, best_count = (False, 1.0), -1
+def _chosen(Eflat: Tensor, points1: Tensor, points2: Tensor, K1: Tensor, K2: Tensor, fn=_candidates) -> Tensor:
+    """``fn`` (``_candidates`` or its Jacobian) of every E ``(B, 9)``, at the candidate cheirality picks."""
     with torch.no_grad():
-        for transpose_w in (False, True):
-            for t_sign in (1.0, -1.0):
-                y = _pose(Eflat.detach(), transpose_w, t_sign)
-                z1, z2 = _depths(y[:9].reshape(3, 3), y[9:], x1, x2)
-                count = int(((z1 > 0) & (z2 > 0)).sum())
-                if count > best_count:
-                    best, best_count = (transpose_w, t_sign), count
-    return best
+        idx = _cheirality(torch.func.vmap(_candidates)(Eflat), _rays(points1, K1), _rays(points2, K2))
+    return torch.func.vmap(fn)(Eflat)[torch.arange(Eflat.shape[0]), idx]
 
 
 def relative_pose(E: Tensor, points1: Tensor, points2: Tensor, K1: Tensor, K2: Tensor) -> Tuple[Tensor, Tensor]:
@@ -156,11 +159,9 @@ def relative_pose(E: Tensor, points1: Tensor, points2: Tensor, K1: Tensor, K2: T
     """
     _check_pose_inputs(E, points1, points2, "relative_pose")
     K1, K2 = (K.expand(E.shape[0], 3, 3) for K in (K1, K2))
-    ys = []
-    for Eb, p1, p2, k1, k2 in zip(E, points1, points2, K1, K2):
-        Eflat = (2.0**0.5) * Eb.flatten() / Eb.flatten().norm()
-        ys.append(_pose(Eflat, *_branch(Eflat, _rays(p1, k1), _rays(p2, k2))))
-    y = torch.stack(ys)
+    Eflat = E.flatten(-2)
+    Eflat = (2.0**0.5) * Eflat / Eflat.norm(dim=-1, keepdim=True)
+    y = _chosen(Eflat, points1, points2, K1, K2)
     return y[:, :9].reshape(-1, 3, 3), y[:, 9:]
 
 
@@ -213,18 +214,11 @@ def motion_with_covariance(E: Tensor, cov_E: Tensor, points1: Tensor, points2: T
     _check_F(E, cov_E, "motion_with_covariance", names=("E", "cov_E"))
     _check_pose_inputs(E, points1, points2, "motion_with_covariance")
     K1, K2 = (K.expand(E.shape[0], 3, 3) for K in (K1, K2))
-    out = {k: [] for k in ("R", "t", "cR", "ct")}
-    for Eb, Cb, p1, p2, k1, k2 in zip(E, cov_E, points1, points2, K1, K2):
-        branch = _branch(Eb.flatten(), _rays(p1, k1), _rays(p2, k2))
-        y = _pose(Eb.flatten(), *branch)
-        J = torch.func.jacrev(_pose)(Eb.flatten(), *branch)
-        C = J @ Cb @ J.mT
-        out["R"].append(y[:9].reshape(3, 3))
-        out["t"].append(y[9:])
-        out["cR"].append(C[:9, :9])
-        out["ct"].append(C[9:, 9:])
-    st = {k: torch.stack(v) for k, v in out.items()}
-    return RelativePose(st["R"], st["t"], st["cR"], st["ct"])
+    Eflat = E.flatten(-2)
+    y = _chosen(Eflat, points1, points2, K1, K2)
+    J = _chosen(Eflat, points1, points2, K1, K2, fn=torch.func.jacrev(_candidates))  # (B, 12, 9)
+    C = J @ cov_E @ J.mT
+    return RelativePose(y[:, :9].reshape(-1, 3, 3), y[:, 9:], C[:, :9, :9], C[:, 9:, 9:])
 
 
 def _vee(M: Tensor) -> Tensor:
