@@ -25,7 +25,9 @@ from torch import Tensor
 from ..geometry import (epipoles_on_sphere_with_covariance, essential_from_fundamental_with_covariance, fundamental_8point,
                         fundamental_with_covariance, motion_with_covariance, relative_pose, rotation_vector,
                         rotation_vector_covariance)
+from ..geometry.epipolar import _sampson_distances
 from ..geometry.scenes import intrinsics as _K, skew
+from ..linalg import svd
 from ..uncertainty import chi2_radius, covariance_of, coverage, mahalanobis
 from .epipoles import _ellipse
 from ._io import pyplot
@@ -76,13 +78,6 @@ def _match(seed: int):
     return left, right, *(torch.from_numpy(a[keep]) for a in (p1, p2, sizes)), counts
 
 
-def sampson(F: Tensor, p1: Tensor, p2: Tensor) -> Tensor:
-    """Signed Sampson distances (N,) in pixels of correspondences (N, 2) to F (3, 3), any scale."""
-    x1, x2 = (torch.cat([p, torch.ones_like(p[:, :1])], 1) for p in (p1, p2))
-    Fx1, Ftx2 = x1 @ F.T, x2 @ F
-    return (x2 * Fx1).sum(1) / (Fx1[:, :2].pow(2).sum(1) + Ftx2[:, :2].pow(2).sum(1)).sqrt()
-
-
 def _rms(r: Tensor) -> float:
     return float(r.pow(2).mean().sqrt())
 
@@ -131,8 +126,8 @@ def _analyse(F: Tensor, cov_F: Tensor, P1: Tensor, P2: Tensor, K1: Tensor, K2: T
         "t_angle_deg": _angle_deg(t, -X), "t_std_deg": _std_deg(cov_t, 2),
         "consistency": max(float((cov_joint[:3, :3] - cov_w).abs().max() / cov_w.abs().max()),
                            float((cov_joint[3:, 3:] - cov_t).abs().max() / cov_t.abs().max())),
-        "rms_F": _rms(sampson(F[0], P1, P2)),
-        "rms_pose": _rms(sampson(K2.inverse().T @ skew(t) @ R @ K1.inverse(), P1, P2)),
+        "rms_F": _rms(_sampson_distances(F[0], P1, P2)),
+        "rms_pose": _rms(_sampson_distances(K2.inverse().T @ skew(t) @ R @ K1.inverse(), P1, P2)),
     }
     out["d_R"], out["p_R"] = _test(w_true, zero, cov_w, 3)
     out["d_t"], out["p_t"] = _test(-X, t, cov_t, 2)
@@ -151,7 +146,7 @@ def _bootstrap(ref: Dict, P1: Tensor, P2: Tensor, K1: Tensor, K2: Tensor, n: int
     F = fundamental_8point(q1, q2)
     m = min(N, CHEIRALITY_POINTS)  # the cheirality vote needs few points (the resample is random)
     Rb, tb = relative_pose(K2.T @ F @ K1, q1[:, :m].contiguous(), q2[:, :m].contiguous(), K1, K2)
-    U, _, Vh = torch.linalg.svd(F)
+    U, _, Vh = svd(F)
     cloud = {"omega": rotation_vector(Rb, torch.eye(3, dtype=F.dtype)), "t": tb, "e1": Vh[:, 2], "e2": U[:, :, 2]}
     w = rotation_vector(Rb, ref["R"])  # the coordinates of cov_omega
     stats = {"n": n, "omega_trace_ratio": float(ref["cov_omega"].trace() / torch.cov(w.T).trace()),
@@ -172,14 +167,14 @@ def run(sigmas: Sequence[float], trials: int, seed: int, out: Path, progress) ->
     res: Dict[str, Dict] = {}
     for key in progress(list(ESTIMATORS), desc="realpair: estimators"):
         F, cov1 = fundamental_with_covariance(P1[None], P2[None], sigma=1.0, refine=key == "refined", iterations=REFINE_ITERATIONS)
-        r = sampson(F[0], P1, P2)
+        r = _sampson_distances(F[0], P1, P2)
         sigma = math.sqrt(float(r.pow(2).sum()) / (r.numel() - 7))  # σ̂² = Σr² / (N − 7): F has 7 dof
         res[key] = {"sigma": sigma, "residuals": r, **_analyse(F, sigma**2 * cov1, P1, P2, K1, K2)}
     n_boot = max(10, int(trials))
     cloud, bstats = _bootstrap(res["8point"], P1, P2, K1, K2, n_boot, torch.Generator().manual_seed(seed))
 
     r, sigma = res["refined"]["residuals"], res["refined"]["sigma"]
-    r_gt = sampson(K2.inverse().T @ skew(-X) @ K1.inverse(), P1, P2)  # the rectified F: y1 = y2, whatever K
+    r_gt = _sampson_distances(K2.inverse().T @ skew(-X) @ K1.inverse(), P1, P2)  # the rectified F: y1 = y2, whatever K
     lr = float(r_gt.pow(2).sum() - r.pow(2).sum()) / sigma**2  # likelihood ratio, ~χ²_7 if the truth holds
     dy = P1[:, 1] - P2[:, 1]
     summary = {

@@ -111,10 +111,7 @@ def _eight_point(points1: Tensor, points2: Tensor, weights: Optional[Tensor]) ->
         A = A * weights.unsqueeze(-1)
     # N = 8 leaves the null vector outside the thin SVD: take it from the full V (DESIGN.md D6).
     _, _, Vh = svd(A, full_matrices=A.shape[-2] < 9)
-    Fn = Vh[..., 8, :].reshape(*A.shape[:-2], 3, 3)
-    U, S, Vh3 = svd(Fn)
-    S2 = torch.cat([S[..., :2], torch.zeros_like(S[..., 2:])], -1)
-    Fn = (U * S2.unsqueeze(-2)) @ Vh3
+    Fn = _rank2(Vh[..., 8, :].reshape(*A.shape[:-2], 3, 3))
     return normalize_fundamental(T2.mT @ Fn @ T1)
 
 
@@ -173,23 +170,29 @@ def fundamental_with_covariance(
     return F, sigma**2 * J @ J.mT
 
 
-def _rank2(theta: Tensor) -> Tensor:
-    U, S, Vh = svd(theta.reshape(3, 3))
-    return (U * torch.cat([S[:2], torch.zeros_like(S[2:])]).unsqueeze(-2)) @ Vh
+def _rank2(F: Tensor) -> Tensor:
+    """The closest rank-2 matrix (..., 3, 3) to F: s_3 zeroed."""
+    U, S, Vh = svd(F)
+    return (U * torch.cat([S[..., :2], torch.zeros_like(S[..., 2:])], -1).unsqueeze(-2)) @ Vh
 
 
 def _refined_F(theta: Tensor, p1: Tensor, p2: Tensor) -> Tensor:
     """F (9,) from θ, the rank-2 matrix in Hartley-normalised coordinates of (p1, p2)."""
     T1, T2 = _normalizing_transform(p1), _normalizing_transform(p2)
-    return normalize_fundamental(T2.mT @ _rank2(theta) @ T1).flatten()
+    return normalize_fundamental(T2.mT @ _rank2(theta.reshape(3, 3)) @ T1).flatten()
+
+
+def _sampson_distances(F: Tensor, p1: Tensor, p2: Tensor) -> Tensor:
+    """Signed Sampson distances (N,) in pixels of correspondences (N, 2) to F (3, 3) of any
+    scale: x2ᵀFx1 / |(Fx1)₁,₂, (Fᵀx2)₁,₂|."""
+    x1, x2 = _homogeneous(p1), _homogeneous(p2)
+    Fx1, Ftx2 = x1 @ F.mT, x2 @ F
+    return (x2 * Fx1).sum(-1) / (Fx1[:, :2].pow(2).sum(-1) + Ftx2[:, :2].pow(2).sum(-1)).sqrt()
 
 
 def _sampson(theta: Tensor, p1: Tensor, p2: Tensor, w: Optional[Tensor]) -> Tensor:
-    """Signed Sampson distances (N,) in pixels: x2ᵀFx1 / |(Fx1)₁,₂, (Fᵀx2)₁,₂|."""
-    F = _refined_F(theta, p1, p2).reshape(3, 3)
-    x1, x2 = _homogeneous(p1), _homogeneous(p2)
-    Fx1, Ftx2 = x1 @ F.mT, x2 @ F
-    r = (x2 * Fx1).sum(-1) / (Fx1[:, :2].pow(2).sum(-1) + Ftx2[:, :2].pow(2).sum(-1)).sqrt()
+    """(Weighted) Sampson distances of the refined F of θ."""
+    r = _sampson_distances(_refined_F(theta, p1, p2).reshape(3, 3), p1, p2)
     return r if w is None else r * w
 
 
