@@ -9,7 +9,7 @@
 // anywhere); the loops they call are inlined into each clone. GCC makes one clone per string,
 // so on AVX2 machines the avx2 clone, without FMA contraction, runs ("arch=x86-64-v3" would
 // combine both; it measured no faster here).
-#define SVDJAC_HOT __attribute__((target_clones("avx2,fma", "default")))
+#define SVDJAC_HOT __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
 #define SVDJAC_INLINE inline __attribute__((always_inline))
 #else
 #define SVDJAC_HOT

@@ -26,57 +26,62 @@ namespace {
 using at::Tensor;
 
 
-// acc[j] = sum_m coef[m] R[m, c + j] for j < B: B accumulators held in registers across m.
-template <int B, typename scalar_t>
-SVDJAC_INLINE void accumulate(scalar_t* __restrict__ o, const scalar_t* __restrict__ coef,
-                              const scalar_t* __restrict__ R, int64_t cols, int64_t K) {
-  scalar_t acc[B] = {};
+// Eight lanes of scalar_t (GCC vector extension, unaligned): one AVX-512 register of doubles,
+// two AVX2 registers, half of one AVX-512 register of floats.
+template <typename scalar_t>
+struct Lanes8;
+template <>
+struct Lanes8<double> {
+  typedef double type __attribute__((vector_size(64), aligned(8)));
+};
+template <>
+struct Lanes8<float> {
+  typedef float type __attribute__((vector_size(32), aligned(4)));
+};
+
+// out[r * ldo + c] = sum_m coef[r * K + m] R[m * cols + c] for r < RB, c < 8 V: a register block
+// of RB x V vectors of accumulators, so that each vector of R loaded serves RB multiply-adds.
+template <int RB, int V, typename scalar_t>
+SVDJAC_INLINE void panel(scalar_t* __restrict__ out, int64_t ldo, const scalar_t* __restrict__ coef,
+                         const scalar_t* __restrict__ R, int64_t cols, int64_t K) {
+  using vec = typename Lanes8<scalar_t>::type;
+  vec acc[RB][V] = {};
   for (int64_t m = 0; m < K; ++m) {
-    const scalar_t cm = coef[m];
-    const scalar_t* __restrict__ row = R + m * cols;
-    for (int j = 0; j < B; ++j) acc[j] += cm * row[j];
-  }
-  for (int j = 0; j < B; ++j) o[j] = acc[j];
-}
-
-// out[r, c] = sum_m L[r, m] (w[m] - rho) R[m, c] + delta_rc rho, with L[r, m] at
-// L[r * l_row + m * l_col], R row-major (K, cols), w[m] at w[m * w_stride]; coef is scratch of
-// K entries. If symmetric (L = R^T), columns below the diagonal are skipped (in steps of 8 for
-// wide tables) and mirrored.
-template <typename scalar_t>
-SVDJAC_INLINE void table(scalar_t* __restrict__ out, int64_t rows, const scalar_t* __restrict__ L,
-                      int64_t l_row, int64_t l_col, const scalar_t* __restrict__ R, int64_t cols,
-                      const scalar_t* __restrict__ w, int64_t w_stride, int64_t K, scalar_t rho,
-                      bool symmetric, scalar_t* __restrict__ coef) {
-  for (int64_t r = 0; r < rows; ++r) {
-    scalar_t* __restrict__ o = out + r * cols;
-    if (cols < 8) {  // tiny (e.g. the unrolled 3 x 3 kernels): no scratch round trip
-      for (int64_t c = symmetric ? r : 0; c < cols; ++c) {
-        scalar_t acc = scalar_t(0);
-        for (int64_t m = 0; m < K; ++m) acc += L[r * l_row + m * l_col] * (w[m * w_stride] - rho) * R[m * cols + c];
-        o[c] = acc;
-      }
-    } else {
-      for (int64_t m = 0; m < K; ++m) coef[m] = L[r * l_row + m * l_col] * (w[m * w_stride] - rho);
-      int64_t c = symmetric ? r / 8 * 8 : 0;
-      for (; c + 32 <= cols; c += 32) accumulate<32>(o + c, coef, R + c, cols, K);
-      for (; c + 8 <= cols; c += 8) accumulate<8>(o + c, coef, R + c, cols, K);
-      for (; c < cols; ++c) accumulate<1>(o + c, coef, R + c, cols, K);
+    const vec* __restrict__ row = reinterpret_cast<const vec*>(R + m * cols);
+    vec x[V];
+    for (int v = 0; v < V; ++v) x[v] = row[v];
+    for (int r = 0; r < RB; ++r) {
+      const scalar_t w = coef[r * K + m];
+      for (int v = 0; v < V; ++v) acc[r][v] += w * x[v];
     }
-    if (rho != scalar_t(0)) o[r] += rho;
   }
-  if (symmetric)
-    for (int64_t r = 0; r < rows; ++r)
-      for (int64_t c = 0; c < r; ++c) out[r * cols + c] = out[c * cols + r];
+  for (int r = 0; r < RB; ++r)
+    for (int v = 0; v < V; ++v) *reinterpret_cast<vec*>(out + r * ldo + 8 * v) = acc[r][v];
 }
 
-// o[i, j] = X[i * x_stride] V[j] + Ut[i] Y[j]: one M x N block of the answer.
+// out[r * ldo + c] = sum_m coef[r * K + m] R[m * cols + c] for r < RB, c < cols: RB rows of a
+// small matrix product, in column panels of 16 and 8, then one column at a time.
+template <int RB, typename scalar_t>
+SVDJAC_INLINE void rows_times(scalar_t* __restrict__ out, int64_t ldo, const scalar_t* __restrict__ coef,
+                              const scalar_t* __restrict__ R, int64_t cols, int64_t K) {
+  int64_t c = 0;
+  for (; c + 16 <= cols; c += 16) panel<RB, 2>(out + c, ldo, coef, R + c, cols, K);
+  for (; c + 8 <= cols; c += 8) panel<RB, 1>(out + c, ldo, coef, R + c, cols, K);
+  for (; c < cols; ++c) {
+    scalar_t acc[RB] = {};
+    for (int64_t m = 0; m < K; ++m)
+      for (int r = 0; r < RB; ++r) acc[r] += coef[r * K + m] * R[m * cols + c];
+    for (int r = 0; r < RB; ++r) out[r * ldo + c] = acc[r];
+  }
+}
+
+// o[i, j] = X[i] V[j] + Ut[i] Y[j]: one M x N block of the answer.
 template <typename scalar_t>
-SVDJAC_INLINE void block(scalar_t* __restrict__ o, const scalar_t* __restrict__ X, int64_t x_stride,
-                      const scalar_t* __restrict__ Y, const scalar_t* __restrict__ V,
-                      const scalar_t* __restrict__ Ut, int64_t M, int64_t N) {
+SVDJAC_INLINE void block(scalar_t* __restrict__ o, const scalar_t* __restrict__ X,
+                         const scalar_t* __restrict__ Y, const scalar_t* __restrict__ V,
+                         const scalar_t* __restrict__ Ut, int64_t M, int64_t N) {
   for (int64_t i = 0; i < M; ++i, o += N) {
-    const scalar_t xi = X[i * x_stride], ui = Ut[i];
+    const scalar_t xi = X[i], ui = Ut[i];
     for (int64_t j = 0; j < N; ++j) o[j] = xi * V[j] + ui * Y[j];
   }
 }
@@ -93,20 +98,30 @@ struct Matrix {
   scalar_t* dVh;
 };
 
+// The work of one matrix is a grid of pieces (k, g): singular index k and a group g of RB
+// rows a of dU[:, k] (g < groups_u()) or rows b of dVh[k] (the other groups). A piece computes
+// the table rows its group needs (X1/Y1 rows a, or X2/Y2 rows b, for this k: RB rows of two
+// small matrix products) into a few KB of scratch and writes its RB blocks of the answer while
+// they are hot; the group g == 0 also writes dS[k]. Pieces are independent, so any split over
+// threads gives bit-identical results.
 // MC, NC: compile-time sizes (0: run-time), so that the 3 x 3 and 2 x 2 loops unroll.
 template <typename scalar_t, int MC = 0, int NC = 0>
 class JacobianKernel {
  public:
+  static constexpr int RB = MC && MC < 4 ? MC : 4;  // rows per group
+
   JacobianKernel(int64_t M, int64_t N, int64_t K, std::optional<double> tol)
       : M_(MC ? MC : M), N_(NC ? NC : N), K_(MC && NC ? std::min(MC, NC) : K), tol_(tol) {}
 
-  // Scratch for one matrix: Ut (K, M), C+/2 and C-/2 (K, K), rho_u, rho_v (K), the
-  // tables X1 (K, M, M), Y1 (K, M, N), Y2 (K, N, N), and K coefficients for tables().
-  int64_t scratch_size() const {
-    return K_ * M_ + 2 * K_ * K_ + 2 * K_ + K_ * (M_ * M_ + M_ * N_ + N_ * N_) + K_;
-  }
-  int64_t k() const { return K_; }
-  scalar_t* coef(scalar_t* scratch) const { return layout(scratch).coef; }
+  // Per-matrix scratch: Ut (K, M), V (N, K), E, F and the transposes of C+/2 and C-/2
+  // (K, K), rho_u, rho_v (K).
+  int64_t scratch_size() const { return K_ * M_ + N_ * K_ + 4 * K_ * K_ + 2 * K_; }
+  // Per-piece scratch: two coefficient panels (K, RB) and the table rows (RB, M), (RB, N).
+  int64_t piece_scratch_size() const { return 2 * K_ * RB + RB * (M_ + N_); }
+  int64_t groups_u() const { return (M_ + RB - 1) / RB; }
+  int64_t groups() const { return groups_u() + (N_ + RB - 1) / RB; }
+  int64_t pieces() const { return K_ * groups(); }
+  int64_t piece_work() const { return RB * (M_ + N_) * (K_ + M_ * N_); }  // multiply-adds, stores
 
   // Ut and the coupling of D2 with the tolerance of D8.
   SVDJAC_INLINE void prepare(const Matrix<scalar_t>& x, scalar_t* scratch) const {
@@ -114,14 +129,17 @@ class JacobianKernel {
     Layout p = layout(scratch);
     for (int64_t i = 0; i < M; ++i)
       for (int64_t m = 0; m < K; ++m) p.Ut[m * M + i] = x.U[i * K + m];
-    // E, F and S+ (D2, D3, D8), stored in place as C+/2, C-/2 and rho.
+    for (int64_t m = 0; m < K; ++m)
+      for (int64_t b = 0; b < N; ++b) p.V[b * K + m] = x.Vh[m * N + b];
+    // E, F and S+ (D2, D3, D8); C+/2 and C-/2 stored transposed (cp[k * K + m] = C+_mk / 2).
     const double tol_value = tol_.value_or(0.0);
-    scalar_coupling(x.S, static_cast<int>(K), tol_ ? &tol_value : nullptr, p.cp, p.cm, p.rho_u);
-    for (int64_t i = 0; i < K * K; ++i) {
-      const scalar_t e = p.cp[i], f = p.cm[i];
-      p.cp[i] = scalar_t(0.5) * (e + f);
-      p.cm[i] = scalar_t(0.5) * (e - f);
-    }
+    scalar_coupling(x.S, static_cast<int>(K), tol_ ? &tol_value : nullptr, p.E, p.F, p.rho_u);
+    for (int64_t k = 0; k < K; ++k)
+      for (int64_t m = 0; m < K; ++m) {
+        const scalar_t e = p.E[m * K + k], f = p.F[m * K + k];
+        p.cp[k * K + m] = scalar_t(0.5) * (e + f);
+        p.cm[k * K + m] = scalar_t(0.5) * (e - f);
+      }
     for (int64_t k = 0; k < K; ++k) {
       const scalar_t sinv = p.rho_u[k];
       p.rho_u[k] = M > K ? sinv : scalar_t(0);
@@ -129,95 +147,99 @@ class JacobianKernel {
     }
   }
 
-  // The tables X1, Y1, Y2 for k in [k0, k1) (after prepare).
-  // coef: scratch of K entries, one per concurrent caller.
-  SVDJAC_INLINE void tables(const Matrix<scalar_t>& x, scalar_t* scratch, int64_t k0, int64_t k1,
-                            scalar_t* coef) const {
-    const int64_t M = MC ? MC : M_, N = NC ? NC : N_, K = MC && NC ? std::min(MC, NC) : K_;
-    Layout p = layout(scratch);
-    for (int64_t k = k0; k < k1; ++k) {
-      // U_am is U[a * K + m]; V_bm is Vh[m * N + b].
-      table(p.X1 + k * M * M, M, x.U, K, 1, p.Ut, M, p.cp + k, K, K, p.rho_u[k], true, coef);
-      table(p.Y1 + k * M * N, M, x.U, K, 1, x.Vh, N, p.cm + k, K, K, scalar_t(0), false, coef);
-      table(p.Y2 + k * N * N, N, x.Vh, 1, N, x.Vh, N, p.cp + k, K, K, p.rho_v[k], true, coef);
-    }
-  }
-
-  // Fills output rows t in [t0, t1): t < M are rows a of dU, t >= M rows b = t - M of dVh;
-  // t == M + N is dS.
-  SVDJAC_INLINE void fill(const Matrix<scalar_t>& x, const scalar_t* scratch, int64_t t0, int64_t t1) const {
-    const int64_t M = MC ? MC : M_, N = NC ? NC : N_, K = MC && NC ? std::min(MC, NC) : K_;
-    Layout p = layout(const_cast<scalar_t*>(scratch));
-    for (int64_t t = t0; t < t1; ++t) {
-      if (t < M) {
-        for (int64_t k = 0; k < K; ++k)
-          block(x.dU + (t * K + k) * M * N, p.X1 + (k * M + t) * M, 1, p.Y1 + (k * M + t) * N,
-                x.Vh + k * N, p.Ut + k * M, M, N);
-      } else if (t < M + N) {
-        const int64_t b = t - M;  // X2[k, b, i] = Y1[k, i, b]
-        for (int64_t k = 0; k < K; ++k)
-          block(x.dVh + (k * N + b) * M * N, p.Y1 + k * M * N + b, N, p.Y2 + (k * N + b) * N,
-                x.Vh + k * N, p.Ut + k * M, M, N);
+  // Pieces [q0, q1) of the grid, q = k * groups() + g (after prepare).
+  SVDJAC_INLINE void run(const Matrix<scalar_t>& x, const scalar_t* scratch, int64_t q0, int64_t q1,
+                         scalar_t* piece) const {
+    const int64_t G = groups(), Gu = groups_u();
+    for (int64_t q = q0; q < q1; ++q) {
+      const int64_t k = q / G, g = q % G;
+      const bool left = g < Gu;  // rows a of dU, else rows b of dVh
+      const int64_t r0 = (left ? g : g - Gu) * RB;
+      const int64_t rows = std::min<int64_t>(RB, (left ? M_ : N_) - r0);
+      if (rows == RB) {
+        group<RB>(x, scratch, k, left, r0, piece);
       } else {
-        for (int64_t k = 0; k < K; ++k) {
-          scalar_t* o = x.dS + k * M * N;
-          for (int64_t i = 0; i < M; ++i)
-            for (int64_t j = 0; j < N; ++j) o[i * N + j] = p.Ut[k * M + i] * x.Vh[k * N + j];
-        }
+        for (int64_t r = r0; r < r0 + rows; ++r) group<1>(x, scratch, k, left, r, piece);
+      }
+      if (g == 0) {
+        const int64_t M = MC ? MC : M_, N = NC ? NC : N_;
+        Layout p = layout(const_cast<scalar_t*>(scratch));
+        scalar_t* o = x.dS + k * M * N;
+        for (int64_t i = 0; i < M; ++i)
+          for (int64_t j = 0; j < N; ++j) o[i * N + j] = p.Ut[k * M + i] * x.Vh[k * N + j];
       }
     }
   }
 
-  int64_t rows() const { return M_ + N_ + 1; }
-
  private:
   struct Layout {
-    scalar_t *Ut, *cp, *cm, *rho_u, *rho_v, *X1, *Y1, *Y2, *coef;
+    scalar_t *Ut, *V, *E, *F, *cp, *cm, *rho_u, *rho_v;
   };
   Layout layout(scalar_t* s) const {
     Layout p;
     p.Ut = s;
-    p.cp = p.Ut + K_ * M_;
+    p.V = p.Ut + K_ * M_;
+    p.E = p.V + N_ * K_;
+    p.F = p.E + K_ * K_;
+    p.cp = p.F + K_ * K_;
     p.cm = p.cp + K_ * K_;
     p.rho_u = p.cm + K_ * K_;
     p.rho_v = p.rho_u + K_;
-    p.X1 = p.rho_v + K_;
-    p.Y1 = p.X1 + K_ * M_ * M_;
-    p.Y2 = p.Y1 + K_ * M_ * N_;
-    p.coef = p.Y2 + K_ * N_ * N_;
     return p;
   }
+
+  // Rows r0 .. r0 + B of dU[:, k] (left) or dVh[k] (right):
+  //   left:  X = X1[k, a, :] = sum_m U_am (C+_mk/2 - rho_u) Ut[m, :] + rho_u e_a,
+  //          Y = Y1[k, a, :] = sum_m U_am C-_mk/2 Vh[m, :],  dU[a, k] = X V_k^T + U_k Y^T;
+  //   right: X = X2[k, b, :] = sum_m V_bm C-_mk/2 Ut[m, :],
+  //          Y = Y2[k, b, :] = sum_m V_bm (C+_mk/2 - rho_v) Vh[m, :] + rho_v e_b,
+  //          dVh[k, b] = X V_k^T + U_k Y^T.
+  template <int B>
+  SVDJAC_INLINE void group(const Matrix<scalar_t>& x, const scalar_t* scratch, int64_t k, bool left,
+                           int64_t r0, scalar_t* piece) const {
+    const int64_t M = MC ? MC : M_, N = NC ? NC : N_, K = MC && NC ? std::min(MC, NC) : K_;
+    Layout p = layout(const_cast<scalar_t*>(scratch));
+    scalar_t *cx = piece, *cy = piece + K * B, *X = piece + 2 * K * B, *Y = X + B * M;
+    const scalar_t rho = left ? p.rho_u[k] : p.rho_v[k];
+    const scalar_t *src = (left ? x.U : p.V) + r0 * K, *cp = p.cp + k * K, *cm = p.cm + k * K;
+    for (int r = 0; r < B; ++r)
+      for (int64_t m = 0; m < K; ++m) {
+        const scalar_t v = src[r * K + m], wp = cp[m] - rho, wm = cm[m];
+        cx[r * K + m] = v * (left ? wp : wm);
+        cy[r * K + m] = v * (left ? wm : wp);
+      }
+    rows_times<B>(X, M, cx, p.Ut, M, K);
+    rows_times<B>(Y, N, cy, x.Vh, N, K);
+    for (int r = 0; r < B; ++r) {
+      if (rho != scalar_t(0)) (left ? X + r * M : Y + r * N)[r0 + r] += rho;
+      scalar_t* o = left ? x.dU + ((r0 + r) * K + k) * M * N : x.dVh + (k * N + r0 + r) * M * N;
+      block(o, X + r * M, Y + r * N, x.Vh + k * N, p.Ut + k * M, M, N);
+    }
+  }
+
   int64_t M_, N_, K_;
   std::optional<double> tol_;
 };
 
-// Drivers (SVDJAC_HOT clones each): whole matrices [m0, m1) of a batch; the tables of one
-// matrix for k in [k0, k1); the output rows [t0, t1) of one matrix.
+// Drivers (SVDJAC_HOT clones each): whole matrices [m0, m1) of a batch, or the pieces
+// [q0, q1) of one matrix.
 template <typename scalar_t, typename Kernel>
 SVDJAC_HOT void jacobian_matrices(const Kernel& kernel, const scalar_t* U,
                                   const scalar_t* S, const scalar_t* Vh, scalar_t* dU,
                                   scalar_t* dS, scalar_t* dVh, int64_t M, int64_t N, int64_t K,
-                                  int64_t m0, int64_t m1, scalar_t* scratch) {
+                                  int64_t m0, int64_t m1, scalar_t* scratch, scalar_t* piece) {
   for (int64_t m = m0; m < m1; ++m) {
     const Matrix<scalar_t> x{U + m * M * K,         S + m * K,         Vh + m * K * N,
                              dU + m * M * K * M * N, dS + m * K * M * N, dVh + m * K * N * M * N};
     kernel.prepare(x, scratch);
-    kernel.tables(x, scratch, 0, K, kernel.coef(scratch));
-    kernel.fill(x, scratch, 0, kernel.rows());
+    kernel.run(x, scratch, 0, kernel.pieces(), piece);
   }
 }
 
 template <typename scalar_t, typename Kernel>
-SVDJAC_HOT void jacobian_tables(const Kernel& kernel, const Matrix<scalar_t>& x,
-                                scalar_t* scratch, int64_t k0, int64_t k1) {
-  std::vector<scalar_t> coef(kernel.k());  // tasks share the scratch: one coefficient row each
-  kernel.tables(x, scratch, k0, k1, coef.data());
-}
-
-template <typename scalar_t, typename Kernel>
-SVDJAC_HOT void jacobian_fill(const Kernel& kernel, const Matrix<scalar_t>& x,
-                              const scalar_t* scratch, int64_t t0, int64_t t1) {
-  kernel.fill(x, scratch, t0, t1);
+SVDJAC_HOT void jacobian_pieces(const Kernel& kernel, const Matrix<scalar_t>& x,
+                                const scalar_t* scratch, int64_t q0, int64_t q1, scalar_t* piece) {
+  kernel.run(x, scratch, q0, q1, piece);
 }
 
 }  // namespace
@@ -251,20 +273,19 @@ std::tuple<Tensor, Tensor, Tensor> svd_jacobian(const Tensor& U_in, const Tensor
         if (b > 1) {
           // Many matrices: one task per group of matrices, scratch allocated once per task.
           for_each_chunk(b, work, [&](int64_t begin, int64_t end) {
-            std::vector<scalar_t> scratch(kernel.scratch_size());
+            std::vector<scalar_t> scratch(kernel.scratch_size()), piece(kernel.piece_scratch_size());
             jacobian_matrices<scalar_t>(kernel, u, sv, vh, du, ds, dvh, M, N, K, begin, end,
-                                        scratch.data());
+                                        scratch.data(), piece.data());
           });
         } else {
-          // One (large) matrix: the tables parallel over k, then the fill parallel over rows.
+          // One (large) matrix: its pieces in parallel.
           std::vector<scalar_t> scratch(kernel.scratch_size());
           const Matrix<scalar_t> x{u, sv, vh, du, ds, dvh};
           kernel.prepare(x, scratch.data());
-          at::parallel_for(0, K, 1, [&](int64_t k0, int64_t k1) {
-            jacobian_tables<scalar_t>(kernel, x, scratch.data(), k0, k1);
-          });
-          at::parallel_for(0, kernel.rows(), 1, [&](int64_t t0, int64_t t1) {
-            jacobian_fill<scalar_t>(kernel, x, scratch.data(), t0, t1);
+          const int64_t grain = std::max<int64_t>(1, (int64_t(1) << 16) / kernel.piece_work());
+          at::parallel_for(0, kernel.pieces(), grain, [&](int64_t q0, int64_t q1) {
+            std::vector<scalar_t> piece(kernel.piece_scratch_size());
+            jacobian_pieces<scalar_t>(kernel, x, scratch.data(), q0, q1, piece.data());
           });
         }
       };
