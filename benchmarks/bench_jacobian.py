@@ -5,8 +5,9 @@ finite differences, and the cost of merely writing the output — measured in on
     python benchmarks/bench_jacobian.py --quick    # small sizes only
     python benchmarks/bench_jacobian.py --no-memory
 
-Times are medians; "x" columns are (their time) / (svd_jacobian time), so > 1 means
-svd_jacobian is faster; "floor" is svd_jacobian / fill (1 = as fast as writing the answer).
+Times are medians, the methods of a shape measured interleaved (timing.compare); "x" columns
+are (their time) / (svd_jacobian time), so > 1 means svd_jacobian is faster; "floor" is
+svd_jacobian / fill (1 = as fast as writing the answer).
 Peak memory is the growth of the peak RSS of a fresh process running one call (Linux). Each
 shape runs in its own process with glibc's mmap/trim thresholds raised (see main()), so that
 repeated calls reuse memory instead of page-faulting fresh pages.
@@ -18,7 +19,7 @@ import subprocess
 import sys
 
 import torch
-from timing import timeit
+from timing import compare
 
 import torch_svdjac
 from torch_svdjac.jacobian import jacobian_nbytes
@@ -107,12 +108,9 @@ def main():
         A = make(shape)
         ms = methods(A)
         N = max(shape[-2:])
-        t = {}
-        for name, fn in ms.items():
-            if name == "finite_diff" and N > args.skip_fd_above:
-                t[name] = float("nan")
-                continue
-            t[name] = timeit(fn)
+        if N > args.skip_fd_above:
+            del ms["finite_diff"]
+        t = {"finite_diff": float("nan"), **compare(ms)}
         ours = t["svd_jacobian"]
         row = (
             f"{'x'.join(map(str, shape)):>14} {jacobian_nbytes(shape, A.dtype) / 1e6:7.1f}MB {fmt_time(ours):>13} "

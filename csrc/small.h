@@ -5,14 +5,22 @@
 #include <cstdint>
 
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
-// Hot drivers get "avx2" and "fma" clones chosen at load time (the default clone runs
-// anywhere); the loops they call are inlined into each clone. GCC makes one clone per string,
-// so on AVX2 machines the avx2 clone, without FMA contraction, runs ("arch=x86-64-v3" would
-// combine both; it measured no faster here).
-#define SVDJAC_HOT __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
+// Hot drivers get clones chosen at load time (the default clone runs anywhere); the loops they
+// call are inlined into each clone.
+// SVDJAC_HOT (the Jacobi rotations): an AVX2 clone without FMA. Contracting the rotation
+// formulas into FMAs costs accuracy (test_small_svd_no_worse_than_lapack fails with them).
+// SVDJAC_HOT_FMA (the Jacobian): clones for x86-64-v4 (AVX-512) and v3 (AVX2 + FMA); GCC
+// before 11 does not know these levels and gets an AVX2 clone.
+#define SVDJAC_HOT __attribute__((target_clones("avx2", "default")))
+#if __GNUC__ >= 11
+#define SVDJAC_HOT_FMA __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
+#else
+#define SVDJAC_HOT_FMA SVDJAC_HOT
+#endif
 #define SVDJAC_INLINE inline __attribute__((always_inline))
 #else
 #define SVDJAC_HOT
+#define SVDJAC_HOT_FMA
 #define SVDJAC_INLINE inline
 #endif
 

@@ -9,11 +9,15 @@
 //   dU[a,k,i,j]  = X1[k,a,i] V_jk + U_ik Y1[k,a,j]
 //   dVh[k,b,i,j] = X2[k,b,i] V_jk + U_ik Y2[k,b,j]
 //   dS[k,i,j]    = U_ik V_jk                                          (D1)
-// X1 and Y2 are symmetric in their last two indices (the loops skip most of the lower half)
-// and X2 is Y1 transposed, so the tables cost about K^2 (M + N)^2 / 2 multiply-adds; the fill
-// writes the O(K M N (M + N)) answer once.
-// Every element is computed by the same instructions whatever the batch split, so results
-// do not depend on the thread count.
+// The work is a grid of pieces (k, g): singular index k and a group g of up to four rows a of
+// dU[:, k] or rows b of dVh[k]. A piece computes the table rows its group needs and writes its
+// blocks of the answer while they are hot. X1 and Y2 are symmetric in their last two indices
+// and X2 is Y1 transposed, so a piece computes (with register-blocked vector panels) only
+// the columns of X1/Y2 from its own 8-aligned diagonal block on, and copies the others and X2
+// from rows that earlier pieces of the same k left in the thread's scratch: the tables cost
+// about K^2 (M + N)^2 / 2 multiply-adds and the answer, O(K M N (M + N)), is written once.
+// Which entries are computed and which copied depends only on their position, so results are
+// bit-identical whatever the thread count or batch split.
 #include <vector>
 
 #include "common.h"
@@ -26,6 +30,9 @@ namespace {
 using at::Tensor;
 
 
+// out[r * ldo + c] = sum_m coef[r * K + m] R[m * ldr + c] for r < RB, c < 8 V: a register block
+// of RB x V vectors of 8 accumulators, so that each vector of R loaded serves RB multiply-adds.
+#if defined(__GNUC__)
 // Eight lanes of scalar_t (GCC vector extension, unaligned): one AVX-512 register of doubles,
 // two AVX2 registers, half of one AVX-512 register of floats.
 template <typename scalar_t>
@@ -39,15 +46,13 @@ struct Lanes8<float> {
   typedef float type __attribute__((vector_size(32), aligned(4)));
 };
 
-// out[r * ldo + c] = sum_m coef[r * K + m] R[m * cols + c] for r < RB, c < 8 V: a register block
-// of RB x V vectors of accumulators, so that each vector of R loaded serves RB multiply-adds.
 template <int RB, int V, typename scalar_t>
 SVDJAC_INLINE void panel(scalar_t* __restrict__ out, int64_t ldo, const scalar_t* __restrict__ coef,
-                         const scalar_t* __restrict__ R, int64_t cols, int64_t K) {
+                         const scalar_t* __restrict__ R, int64_t ldr, int64_t K) {
   using vec = typename Lanes8<scalar_t>::type;
   vec acc[RB][V] = {};
   for (int64_t m = 0; m < K; ++m) {
-    const vec* __restrict__ row = reinterpret_cast<const vec*>(R + m * cols);
+    const vec* __restrict__ row = reinterpret_cast<const vec*>(R + m * ldr);
     vec x[V];
     for (int v = 0; v < V; ++v) x[v] = row[v];
     for (int r = 0; r < RB; ++r) {
@@ -58,31 +63,44 @@ SVDJAC_INLINE void panel(scalar_t* __restrict__ out, int64_t ldo, const scalar_t
   for (int r = 0; r < RB; ++r)
     for (int v = 0; v < V; ++v) *reinterpret_cast<vec*>(out + r * ldo + 8 * v) = acc[r][v];
 }
+#else
+template <int RB, int V, typename scalar_t>
+inline void panel(scalar_t* out, int64_t ldo, const scalar_t* coef, const scalar_t* R, int64_t ldr,
+                  int64_t K) {
+  scalar_t acc[RB][8 * V] = {};
+  for (int64_t m = 0; m < K; ++m)
+    for (int r = 0; r < RB; ++r)
+      for (int j = 0; j < 8 * V; ++j) acc[r][j] += coef[r * K + m] * R[m * ldr + j];
+  for (int r = 0; r < RB; ++r)
+    for (int j = 0; j < 8 * V; ++j) out[r * ldo + j] = acc[r][j];
+}
+#endif
 
-// out[r * ldo + c] = sum_m coef[r * K + m] R[m * cols + c] for r < RB, c < cols: RB rows of a
+// out[r * ldo + c] = sum_m coef[r * K + m] R[m * ldr + c] for r < RB, c < cols: RB rows of a
 // small matrix product, in column panels of 16 and 8, then one column at a time.
 template <int RB, typename scalar_t>
 SVDJAC_INLINE void rows_times(scalar_t* __restrict__ out, int64_t ldo, const scalar_t* __restrict__ coef,
-                              const scalar_t* __restrict__ R, int64_t cols, int64_t K) {
+                              const scalar_t* __restrict__ R, int64_t ldr, int64_t cols, int64_t K) {
   int64_t c = 0;
-  for (; c + 16 <= cols; c += 16) panel<RB, 2>(out + c, ldo, coef, R + c, cols, K);
-  for (; c + 8 <= cols; c += 8) panel<RB, 1>(out + c, ldo, coef, R + c, cols, K);
+  for (; c + 16 <= cols; c += 16) panel<RB, 2>(out + c, ldo, coef, R + c, ldr, K);
+  for (; c + 8 <= cols; c += 8) panel<RB, 1>(out + c, ldo, coef, R + c, ldr, K);
   for (; c < cols; ++c) {
     scalar_t acc[RB] = {};
     for (int64_t m = 0; m < K; ++m)
-      for (int r = 0; r < RB; ++r) acc[r] += coef[r * K + m] * R[m * cols + c];
+      for (int r = 0; r < RB; ++r) acc[r] += coef[r * K + m] * R[m * ldr + c];
     for (int r = 0; r < RB; ++r) out[r * ldo + c] = acc[r];
   }
 }
 
-// o[i, j] = X[i] V[j] + Ut[i] Y[j]: one M x N block of the answer.
+// o[i, j] = X[i * xs] V[j] + Ut[i] Y[j] for rows i0 <= i < i1 of an M x N block of the answer.
 template <typename scalar_t>
-SVDJAC_INLINE void block(scalar_t* __restrict__ o, const scalar_t* __restrict__ X,
+SVDJAC_INLINE void block(scalar_t* __restrict__ o, const scalar_t* __restrict__ X, int64_t xs,
                          const scalar_t* __restrict__ Y, const scalar_t* __restrict__ V,
-                         const scalar_t* __restrict__ Ut, int64_t M, int64_t N) {
-  for (int64_t i = 0; i < M; ++i, o += N) {
-    const scalar_t xi = X[i], ui = Ut[i];
-    for (int64_t j = 0; j < N; ++j) o[j] = xi * V[j] + ui * Y[j];
+                         const scalar_t* __restrict__ Ut, int64_t i0, int64_t i1, int64_t N) {
+  for (int64_t i = i0; i < i1; ++i) {
+    const scalar_t xi = X[i * xs], ui = Ut[i];
+    scalar_t* __restrict__ row = o + i * N;
+    for (int64_t j = 0; j < N; ++j) row[j] = xi * V[j] + ui * Y[j];
   }
 }
 
@@ -98,12 +116,6 @@ struct Matrix {
   scalar_t* dVh;
 };
 
-// The work of one matrix is a grid of pieces (k, g): singular index k and a group g of RB
-// rows a of dU[:, k] (g < groups_u()) or rows b of dVh[k] (the other groups). A piece computes
-// the table rows its group needs (X1/Y1 rows a, or X2/Y2 rows b, for this k: RB rows of two
-// small matrix products) into a few KB of scratch and writes its RB blocks of the answer while
-// they are hot; the group g == 0 also writes dS[k]. Pieces are independent, so any split over
-// threads gives bit-identical results.
 // MC, NC: compile-time sizes (0: run-time), so that the 3 x 3 and 2 x 2 loops unroll.
 template <typename scalar_t, int MC = 0, int NC = 0>
 class JacobianKernel {
@@ -116,14 +128,15 @@ class JacobianKernel {
   // Per-matrix scratch: Ut (K, M), V (N, K), E, F and the transposes of C+/2 and C-/2
   // (K, K), rho_u, rho_v (K).
   int64_t scratch_size() const { return K_ * M_ + N_ * K_ + 4 * K_ * K_ + 2 * K_; }
-  // Per-piece scratch: two coefficient panels (K, RB) and the table rows (RB, M), (RB, N).
-  int64_t piece_scratch_size() const { return 2 * K_ * RB + RB * (M_ + N_); }
+  // Per-thread scratch: two coefficient panels (RB, K) and the tables of the current k:
+  // X1 (M, M), Y1 (M, N), Y2 (N, N).
+  int64_t piece_scratch_size() const { return 2 * RB * K_ + M_ * M_ + M_ * N_ + N_ * N_; }
   int64_t groups_u() const { return (M_ + RB - 1) / RB; }
   int64_t groups() const { return groups_u() + (N_ + RB - 1) / RB; }
   int64_t pieces() const { return K_ * groups(); }
   int64_t piece_work() const { return RB * (M_ + N_) * (K_ + M_ * N_); }  // multiply-adds, stores
 
-  // Ut and the coupling of D2 with the tolerance of D8.
+  // Ut, V and the coupling of D2 with the tolerance of D8.
   SVDJAC_INLINE void prepare(const Matrix<scalar_t>& x, scalar_t* scratch) const {
     const int64_t M = MC ? MC : M_, N = NC ? NC : N_, K = MC && NC ? std::min(MC, NC) : K_;
     Layout p = layout(scratch);
@@ -147,27 +160,17 @@ class JacobianKernel {
     }
   }
 
-  // Pieces [q0, q1) of the grid, q = k * groups() + g (after prepare).
+  // Pieces [q0, q1) of the grid, q = k * groups() + g (after prepare). `work`: per-thread
+  // scratch of piece_scratch_size(). A range that starts inside a k first recomputes the
+  // table rows of that k's earlier groups (without writing their blocks).
   SVDJAC_INLINE void run(const Matrix<scalar_t>& x, const scalar_t* scratch, int64_t q0, int64_t q1,
-                         scalar_t* piece) const {
-    const int64_t G = groups(), Gu = groups_u();
+                         scalar_t* work) const {
+    const int64_t G = groups();
     for (int64_t q = q0; q < q1; ++q) {
       const int64_t k = q / G, g = q % G;
-      const bool left = g < Gu;  // rows a of dU, else rows b of dVh
-      const int64_t r0 = (left ? g : g - Gu) * RB;
-      const int64_t rows = std::min<int64_t>(RB, (left ? M_ : N_) - r0);
-      if (rows == RB) {
-        group<RB>(x, scratch, k, left, r0, piece);
-      } else {
-        for (int64_t r = r0; r < r0 + rows; ++r) group<1>(x, scratch, k, left, r, piece);
-      }
-      if (g == 0) {
-        const int64_t M = MC ? MC : M_, N = NC ? NC : N_;
-        Layout p = layout(const_cast<scalar_t*>(scratch));
-        scalar_t* o = x.dS + k * M * N;
-        for (int64_t i = 0; i < M; ++i)
-          for (int64_t j = 0; j < N; ++j) o[i * N + j] = p.Ut[k * M + i] * x.Vh[k * N + j];
-      }
+      if (q == q0)
+        for (int64_t h = 0; h < g; ++h) piece(x, scratch, k, h, work, false);
+      piece(x, scratch, k, g, work, true);
     }
   }
 
@@ -188,32 +191,73 @@ class JacobianKernel {
     return p;
   }
 
-  // Rows r0 .. r0 + B of dU[:, k] (left) or dVh[k] (right):
-  //   left:  X = X1[k, a, :] = sum_m U_am (C+_mk/2 - rho_u) Ut[m, :] + rho_u e_a,
-  //          Y = Y1[k, a, :] = sum_m U_am C-_mk/2 Vh[m, :],  dU[a, k] = X V_k^T + U_k Y^T;
-  //   right: X = X2[k, b, :] = sum_m V_bm C-_mk/2 Ut[m, :],
-  //          Y = Y2[k, b, :] = sum_m V_bm (C+_mk/2 - rho_v) Vh[m, :] + rho_v e_b,
-  //          dVh[k, b] = X V_k^T + U_k Y^T.
+  SVDJAC_INLINE void piece(const Matrix<scalar_t>& x, const scalar_t* scratch, int64_t k, int64_t g,
+                           scalar_t* work, bool write) const {
+    const int64_t Gu = groups_u();
+    const bool left = g < Gu;  // rows a of dU, else rows b of dVh
+    const int64_t r0 = (left ? g : g - Gu) * RB;
+    const int64_t rows = std::min<int64_t>(RB, (left ? M_ : N_) - r0);
+    if (rows == RB) {
+      group<RB>(x, scratch, k, left, r0, work, write);
+    } else {
+      for (int64_t r = r0; r < r0 + rows; ++r) group<1>(x, scratch, k, left, r, work, write);
+    }
+    if (write && g == 0) {
+      const int64_t M = MC ? MC : M_, N = NC ? NC : N_;
+      Layout p = layout(const_cast<scalar_t*>(scratch));
+      scalar_t* o = x.dS + k * M * N;
+      for (int64_t i = 0; i < M; ++i)
+        for (int64_t j = 0; j < N; ++j) o[i * N + j] = p.Ut[k * M + i] * x.Vh[k * N + j];
+    }
+  }
+
+  // Rows r0 .. r0 + B of the tables of this k, and (write) of dU[:, k] (left) or dVh[k] (right):
+  //   left:  X1[k, a, :] = sum_m U_am (C+_mk/2 - rho_u) Ut[m, :] + rho_u e_a,
+  //          Y1[k, a, :] = sum_m U_am C-_mk/2 Vh[m, :],            dU[a, k] = X1 V_k^T + U_k Y1^T;
+  //   right: X2[k, b, :] = Y1[k, :, b],
+  //          Y2[k, b, :] = sum_m V_bm (C+_mk/2 - rho_v) Vh[m, :] + rho_v e_b,
+  //                                                               dVh[k, b] = X2 V_k^T + U_k Y2^T.
+  // Columns of X1 / Y2 left of c0 (the 8-aligned start of the rows' diagonal block) are not
+  // computed but taken from the rows above, which earlier groups of this k computed (read in
+  // place for X1, copied for Y2); X2 is read in place from Y1.
   template <int B>
   SVDJAC_INLINE void group(const Matrix<scalar_t>& x, const scalar_t* scratch, int64_t k, bool left,
-                           int64_t r0, scalar_t* piece) const {
+                           int64_t r0, scalar_t* work, bool write) const {
     const int64_t M = MC ? MC : M_, N = NC ? NC : N_, K = MC && NC ? std::min(MC, NC) : K_;
     Layout p = layout(const_cast<scalar_t*>(scratch));
-    scalar_t *cx = piece, *cy = piece + K * B, *X = piece + 2 * K * B, *Y = X + B * M;
+    scalar_t *cx = work, *cy = cx + RB * K, *X1 = cy + RB * K, *Y1 = X1 + M * M, *Y2 = Y1 + M * N;
     const scalar_t rho = left ? p.rho_u[k] : p.rho_v[k];
     const scalar_t *src = (left ? x.U : p.V) + r0 * K, *cp = p.cp + k * K, *cm = p.cm + k * K;
+    const int64_t c0 = r0 / 8 * 8;
+    // The symmetric table of this side (X1 or Y2), its size L, and the rows' coefficients.
+    scalar_t* T = left ? X1 : Y2;
+    const int64_t L = left ? M : N;
     for (int r = 0; r < B; ++r)
       for (int64_t m = 0; m < K; ++m) {
-        const scalar_t v = src[r * K + m], wp = cp[m] - rho, wm = cm[m];
-        cx[r * K + m] = v * (left ? wp : wm);
-        cy[r * K + m] = v * (left ? wm : wp);
+        const scalar_t v = src[r * K + m];
+        cx[r * K + m] = v * (cp[m] - rho);
+        if (left) cy[r * K + m] = v * cm[m];
       }
-    rows_times<B>(X, M, cx, p.Ut, M, K);
-    rows_times<B>(Y, N, cy, x.Vh, N, K);
+    rows_times<B>(T + r0 * L + c0, L, cx, (left ? p.Ut : x.Vh) + c0, L, L - c0, K);
     for (int r = 0; r < B; ++r) {
-      if (rho != scalar_t(0)) (left ? X + r * M : Y + r * N)[r0 + r] += rho;
-      scalar_t* o = left ? x.dU + ((r0 + r) * K + k) * M * N : x.dVh + (k * N + r0 + r) * M * N;
-      block(o, X + r * M, Y + r * N, x.Vh + k * N, p.Ut + k * M, M, N);
+      scalar_t* t = T + (r0 + r) * L;
+      t[r0 + r] += rho;
+      // Y2 rows are read whole by block(); X1 rows left of c0 are read from the rows above.
+      if (!left)
+        for (int64_t j = 0; j < c0; ++j) t[j] = T[j * L + r0 + r];
+    }
+    if (left) rows_times<B>(Y1 + r0 * N, N, cy, x.Vh, N, N, K);
+    if (!write) return;
+    const scalar_t *V = x.Vh + k * N, *Uk = p.Ut + k * M;
+    for (int r = 0; r < B; ++r) {
+      const int64_t row = r0 + r;
+      if (left) {
+        scalar_t* o = x.dU + (row * K + k) * M * N;
+        block(o, X1 + row, M, Y1 + row * N, V, Uk, 0, c0, N);    // X1[k, row, i] = X1[k, i, row]
+        block(o, X1 + row * M, 1, Y1 + row * N, V, Uk, c0, M, N);
+      } else {
+        block(x.dVh + (k * N + row) * M * N, Y1 + row, N, Y2 + row * N, V, Uk, 0, M, N);  // X2 = Y1^T
+      }
     }
   }
 
@@ -221,10 +265,10 @@ class JacobianKernel {
   std::optional<double> tol_;
 };
 
-// Drivers (SVDJAC_HOT clones each): whole matrices [m0, m1) of a batch, or the pieces
+// Drivers (SVDJAC_HOT_FMA clones each): whole matrices [m0, m1) of a batch, or the pieces
 // [q0, q1) of one matrix.
 template <typename scalar_t, typename Kernel>
-SVDJAC_HOT void jacobian_matrices(const Kernel& kernel, const scalar_t* U,
+SVDJAC_HOT_FMA void jacobian_matrices(const Kernel& kernel, const scalar_t* U,
                                   const scalar_t* S, const scalar_t* Vh, scalar_t* dU,
                                   scalar_t* dS, scalar_t* dVh, int64_t M, int64_t N, int64_t K,
                                   int64_t m0, int64_t m1, scalar_t* scratch, scalar_t* piece) {
@@ -237,7 +281,7 @@ SVDJAC_HOT void jacobian_matrices(const Kernel& kernel, const scalar_t* U,
 }
 
 template <typename scalar_t, typename Kernel>
-SVDJAC_HOT void jacobian_pieces(const Kernel& kernel, const Matrix<scalar_t>& x,
+SVDJAC_HOT_FMA void jacobian_pieces(const Kernel& kernel, const Matrix<scalar_t>& x,
                                 const scalar_t* scratch, int64_t q0, int64_t q1, scalar_t* piece) {
   kernel.run(x, scratch, q0, q1, piece);
 }
@@ -278,14 +322,15 @@ std::tuple<Tensor, Tensor, Tensor> svd_jacobian(const Tensor& U_in, const Tensor
                                         scratch.data(), piece.data());
           });
         } else {
-          // One (large) matrix: its pieces in parallel.
+          // One (large) matrix: its pieces in parallel, split evenly (contiguous ranges of k
+          // write contiguous runs of dU and dVh: faster than handing out k's one by one).
           std::vector<scalar_t> scratch(kernel.scratch_size());
           const Matrix<scalar_t> x{u, sv, vh, du, ds, dvh};
           kernel.prepare(x, scratch.data());
           const int64_t grain = std::max<int64_t>(1, (int64_t(1) << 16) / kernel.piece_work());
           at::parallel_for(0, kernel.pieces(), grain, [&](int64_t q0, int64_t q1) {
-            std::vector<scalar_t> piece(kernel.piece_scratch_size());
-            jacobian_pieces<scalar_t>(kernel, x, scratch.data(), q0, q1, piece.data());
+            std::vector<scalar_t> work(kernel.piece_scratch_size());
+            jacobian_pieces<scalar_t>(kernel, x, scratch.data(), q0, q1, work.data());
           });
         }
       };

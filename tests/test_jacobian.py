@@ -75,14 +75,18 @@ def test_opcheck(gen):
 
 
 def test_bit_identical_across_thread_counts(gen):
-    single = torch.randn(40, 36, generator=gen, dtype=torch.float64)  # one matrix with K >= 32: tables parallel over k
+    # One matrix is split into pieces (k, group of rows): with 3 and 5 threads some threads
+    # start inside a k, on a group of rows of dU or of dVh, and recompute the earlier groups'
+    # table rows (36 k x 19 groups; 5 threads start at pieces 137, 274, 411, 548).
+    single = torch.randn(40, 36, generator=gen, dtype=torch.float64)
     for A in (torch.randn(500, 3, 3, generator=gen, dtype=torch.float64), torch.randn(20, 10, 10, generator=gen, dtype=torch.float64), single):
         outs = []
-        for threads in (1, 2):
+        for threads in (1, 2, 3, 5):
             torch.set_num_threads(threads)
             outs.append(torch_svdjac.svd_jacobian(A))
-        for a, b in zip(*outs):
-            assert torch.equal(a, b)
+        for out in outs[1:]:
+            for a, b in zip(outs[0], out):
+                assert torch.equal(a, b)
 
 
 # --------------------------------------------------------------------------- high precision
