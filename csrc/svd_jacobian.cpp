@@ -165,6 +165,16 @@ class JacobianKernel {
   // table rows of that k's earlier groups (without writing their blocks).
   SVDJAC_INLINE void run(const Matrix<scalar_t>& x, const scalar_t* scratch, int64_t q0, int64_t q1,
                          scalar_t* work) const {
+    if (MC && NC && q0 == 0 && q1 == pieces()) {
+      // Compile-time sizes (a whole small matrix): one group per side, loops fully unrolled.
+      static_assert(MC == NC && MC <= RB, "compile-time sizes are square and at most one group");
+      for (int64_t k = 0; k < MC; ++k) {
+        group<RB>(x, scratch, k, true, 0, work, true);
+        group<RB>(x, scratch, k, false, 0, work, true);
+        write_dS(x, scratch, k);
+      }
+      return;
+    }
     const int64_t G = groups();
     for (int64_t q = q0; q < q1; ++q) {
       const int64_t k = q / G, g = q % G;
@@ -202,13 +212,15 @@ class JacobianKernel {
     } else {
       for (int64_t r = r0; r < r0 + rows; ++r) group<1>(x, scratch, k, left, r, work, write);
     }
-    if (write && g == 0) {
-      const int64_t M = MC ? MC : M_, N = NC ? NC : N_;
-      Layout p = layout(const_cast<scalar_t*>(scratch));
-      scalar_t* o = x.dS + k * M * N;
-      for (int64_t i = 0; i < M; ++i)
-        for (int64_t j = 0; j < N; ++j) o[i * N + j] = p.Ut[k * M + i] * x.Vh[k * N + j];
-    }
+    if (write && g == 0) write_dS(x, scratch, k);
+  }
+
+  SVDJAC_INLINE void write_dS(const Matrix<scalar_t>& x, const scalar_t* scratch, int64_t k) const {
+    const int64_t M = MC ? MC : M_, N = NC ? NC : N_;
+    Layout p = layout(const_cast<scalar_t*>(scratch));
+    scalar_t* o = x.dS + k * M * N;
+    for (int64_t i = 0; i < M; ++i)
+      for (int64_t j = 0; j < N; ++j) o[i * N + j] = p.Ut[k * M + i] * x.Vh[k * N + j];
   }
 
   // Rows r0 .. r0 + B of the tables of this k, and (write) of dU[:, k] (left) or dVh[k] (right):
@@ -228,7 +240,7 @@ class JacobianKernel {
     scalar_t *cx = work, *cy = cx + RB * K, *X1 = cy + RB * K, *Y1 = X1 + M * M, *Y2 = Y1 + M * N;
     const scalar_t rho = left ? p.rho_u[k] : p.rho_v[k];
     const scalar_t *src = (left ? x.U : p.V) + r0 * K, *cp = p.cp + k * K, *cm = p.cm + k * K;
-    const int64_t c0 = r0 / 8 * 8;
+    const int64_t c0 = MC && NC ? 0 : r0 / 8 * 8;  // compile-time sizes are below 8
     // The symmetric table of this side (X1 or Y2), its size L, and the rows' coefficients.
     scalar_t* T = left ? X1 : Y2;
     const int64_t L = left ? M : N;
