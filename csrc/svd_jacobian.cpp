@@ -18,6 +18,7 @@
 // about K^2 (M + N)^2 / 2 multiply-adds and the answer, O(K M N (M + N)), is written once.
 // Which entries are computed and which copied depends only on their position, so results are
 // bit-identical whatever the thread count or batch split.
+#include <cstdlib>
 #include <vector>
 
 #include "common.h"
@@ -30,26 +31,50 @@ namespace {
 using at::Tensor;
 
 
-// out[r * ldo + c] = sum_m coef[r * K + m] R[m * ldr + c] for r < RB, c < 8 V: a register block
-// of RB x V vectors of 8 accumulators, so that each vector of R loaded serves RB multiply-adds.
+// Vector width of the table products: 64 bytes where the x86-64-v4 (AVX-512) clone of the
+// drivers runs, else 32 (one AVX2 register; GCC lowers 64-byte vectors on AVX2 through
+// memory, ~50x slower). SVDJAC_VECTOR_BYTES=32|64 overrides it (tests run both paths).
+bool wide_vectors() {
+  if (const char* env = std::getenv("SVDJAC_VECTOR_BYTES")) return std::atoi(env) == 64;
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && __GNUC__ >= 11
+  return __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
+         __builtin_cpu_supports("avx512cd") && __builtin_cpu_supports("avx512dq") &&
+         __builtin_cpu_supports("avx512vl");
+#else
+  return false;
+#endif
+}
+const bool kWideVectors = wide_vectors();
+
+// out[r * ldo + c] = sum_m coef[r * K + m] R[m * ldr + c] for r < RB, c < V W, with W lanes of
+// BYTES bytes: a register block of RB x V vectors of accumulators, so that each vector of R
+// loaded serves RB multiply-adds.
 #if defined(__GNUC__)
-// Eight lanes of scalar_t (GCC vector extension, unaligned): one AVX-512 register of doubles,
-// two AVX2 registers, half of one AVX-512 register of floats.
-template <typename scalar_t>
-struct Lanes8;
+// GCC vector extension types, unaligned (attributes on a dependent type would be ignored).
+template <typename scalar_t, int BYTES>
+struct Lanes;
 template <>
-struct Lanes8<double> {
+struct Lanes<double, 64> {
   typedef double type __attribute__((vector_size(64), aligned(8)));
 };
 template <>
-struct Lanes8<float> {
+struct Lanes<double, 32> {
+  typedef double type __attribute__((vector_size(32), aligned(8)));
+};
+template <>
+struct Lanes<float, 64> {
+  typedef float type __attribute__((vector_size(64), aligned(4)));
+};
+template <>
+struct Lanes<float, 32> {
   typedef float type __attribute__((vector_size(32), aligned(4)));
 };
 
-template <int RB, int V, typename scalar_t>
+template <int RB, int V, int BYTES, typename scalar_t>
 SVDJAC_INLINE void panel(scalar_t* __restrict__ out, int64_t ldo, const scalar_t* __restrict__ coef,
                          const scalar_t* __restrict__ R, int64_t ldr, int64_t K) {
-  using vec = typename Lanes8<scalar_t>::type;
+  using vec = typename Lanes<scalar_t, BYTES>::type;
+  constexpr int W = BYTES / sizeof(scalar_t);
   vec acc[RB][V] = {};
   for (int64_t m = 0; m < K; ++m) {
     const vec* __restrict__ row = reinterpret_cast<const vec*>(R + m * ldr);
@@ -61,35 +86,46 @@ SVDJAC_INLINE void panel(scalar_t* __restrict__ out, int64_t ldo, const scalar_t
     }
   }
   for (int r = 0; r < RB; ++r)
-    for (int v = 0; v < V; ++v) *reinterpret_cast<vec*>(out + r * ldo + 8 * v) = acc[r][v];
+    for (int v = 0; v < V; ++v) *reinterpret_cast<vec*>(out + r * ldo + W * v) = acc[r][v];
 }
 #else
-template <int RB, int V, typename scalar_t>
+template <int RB, int V, int BYTES, typename scalar_t>
 inline void panel(scalar_t* out, int64_t ldo, const scalar_t* coef, const scalar_t* R, int64_t ldr,
                   int64_t K) {
-  scalar_t acc[RB][8 * V] = {};
+  constexpr int C = V * BYTES / sizeof(scalar_t);
+  scalar_t acc[RB][C] = {};
   for (int64_t m = 0; m < K; ++m)
     for (int r = 0; r < RB; ++r)
-      for (int j = 0; j < 8 * V; ++j) acc[r][j] += coef[r * K + m] * R[m * ldr + j];
+      for (int j = 0; j < C; ++j) acc[r][j] += coef[r * K + m] * R[m * ldr + j];
   for (int r = 0; r < RB; ++r)
-    for (int j = 0; j < 8 * V; ++j) out[r * ldo + j] = acc[r][j];
+    for (int j = 0; j < C; ++j) out[r * ldo + j] = acc[r][j];
 }
 #endif
 
 // out[r * ldo + c] = sum_m coef[r * K + m] R[m * ldr + c] for r < RB, c < cols: RB rows of a
-// small matrix product, in column panels of 16 and 8, then one column at a time.
-template <int RB, typename scalar_t>
-SVDJAC_INLINE void rows_times(scalar_t* __restrict__ out, int64_t ldo, const scalar_t* __restrict__ coef,
-                              const scalar_t* __restrict__ R, int64_t ldr, int64_t cols, int64_t K) {
+// small matrix product, in column panels of two vectors and one, then one column at a time.
+template <int RB, int BYTES, typename scalar_t>
+SVDJAC_INLINE void rows_times_w(scalar_t* __restrict__ out, int64_t ldo, const scalar_t* __restrict__ coef,
+                                const scalar_t* __restrict__ R, int64_t ldr, int64_t cols, int64_t K) {
+  constexpr int W = BYTES / sizeof(scalar_t);
   int64_t c = 0;
-  for (; c + 16 <= cols; c += 16) panel<RB, 2>(out + c, ldo, coef, R + c, ldr, K);
-  for (; c + 8 <= cols; c += 8) panel<RB, 1>(out + c, ldo, coef, R + c, ldr, K);
+  for (; c + 2 * W <= cols; c += 2 * W) panel<RB, 2, BYTES>(out + c, ldo, coef, R + c, ldr, K);
+  for (; c + W <= cols; c += W) panel<RB, 1, BYTES>(out + c, ldo, coef, R + c, ldr, K);
   for (; c < cols; ++c) {
     scalar_t acc[RB] = {};
     for (int64_t m = 0; m < K; ++m)
       for (int r = 0; r < RB; ++r) acc[r] += coef[r * K + m] * R[m * ldr + c];
     for (int r = 0; r < RB; ++r) out[r * ldo + c] = acc[r];
   }
+}
+
+template <int RB, typename scalar_t>
+SVDJAC_INLINE void rows_times(scalar_t* __restrict__ out, int64_t ldo, const scalar_t* __restrict__ coef,
+                              const scalar_t* __restrict__ R, int64_t ldr, int64_t cols, int64_t K) {
+  if (kWideVectors)
+    rows_times_w<RB, 64>(out, ldo, coef, R, ldr, cols, K);
+  else
+    rows_times_w<RB, 32>(out, ldo, coef, R, ldr, cols, K);
 }
 
 // o[i, j] = X[i * xs] V[j] + Ut[i] Y[j] for rows i0 <= i < i1 of an M x N block of the answer.

@@ -1,4 +1,8 @@
 """svd_jacobian (DESIGN.md D7) and finite_difference_jacobian (D9)."""
+import os
+import subprocess
+import sys
+
 import mpmath
 import pytest
 import torch
@@ -72,6 +76,31 @@ def test_opcheck(gen):
         U, S, Vh = torch_svdjac.svd(A)
         for tol in (None, 1e-3):
             torch.library.opcheck(torch.ops.svdjac.svd_jacobian.default, (U, S, Vh, tol))
+
+
+@pytest.mark.parametrize("vector_bytes", ["32", "64"])
+def test_both_vector_widths_match_reference(vector_bytes):
+    """The table products use 64-byte vectors on AVX-512 machines and 32-byte ones elsewhere;
+    SVDJAC_VECTOR_BYTES forces either (read at load time, so in a fresh process). Shapes with
+    column counts that are and are not multiples of the vector widths, float32 and float64."""
+    code = (
+        "import torch, torch_svdjac\n"
+        "from torch_svdjac import reference\n"
+        "g = torch.Generator().manual_seed(0)\n"
+        "worst = 0.0\n"
+        "for shape, dtype in [((40, 36), torch.float64), ((33, 17), torch.float64), ((2, 19, 21), torch.float64),\n"
+        "                     ((24, 40), torch.float32)]:\n"
+        "    A = torch.randn(shape, generator=g, dtype=dtype)\n"
+        "    J = torch_svdjac.svd_jacobian(A)\n"
+        "    R = reference.svd_jacobian(J.U.double(), J.S.double(), J.Vh.double(), None)\n"
+        "    for ours, ref in zip(J[3:], R):\n"
+        "        scale = 1e-11 if dtype == torch.float64 else 1e-3\n"
+        "        worst = max(worst, float((ours.double() - ref).abs().max()) / scale)\n"
+        "print(worst)\n"
+    )
+    env = dict(os.environ, SVDJAC_VECTOR_BYTES=vector_bytes)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert float(out.stdout.strip().splitlines()[-1]) <= 1.0
 
 
 def test_bit_identical_across_thread_counts(gen):
