@@ -32,7 +32,8 @@ def test_matches_torch_jacfwd(gen, shape):
 
 @pytest.mark.parametrize("shape", [(40, 33), (33, 40), (32, 32)])
 def test_large_single_matrix_matches_torch_jacfwd(gen, shape):
-    """K >= 32 on a single matrix takes the BLAS tables."""
+    """Single matrices with K >= 32: several column panels per table row, rows left of the
+    diagonal block read from earlier rows, and (40 x 33, 33 x 40) rectangular sides."""
     A = torch.randn(shape, generator=gen, dtype=torch.float64)
     for ours, theirs in zip(torch_svdjac.svd_jacobian(A)[3:], jacfwd_torch(A)):
         torch.testing.assert_close(ours, theirs, atol=1e-11, rtol=0)
