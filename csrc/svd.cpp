@@ -1,11 +1,26 @@
 // Forward SVD through ATen/LAPACK, parallel over the batch.
 #include <atomic>
+#include <cmath>
 
 #include "common.h"
 #include "ops.h"
 #include "small.h"
 
 namespace svdjac {
+namespace {
+
+// dst (row-major, contiguous) = src, a (b, r, c) tensor of any strides.
+template <typename scalar_t>
+void copy_matrices(const at::Tensor& src, scalar_t* dst) {
+  const scalar_t* p = src.const_data_ptr<scalar_t>();
+  const int64_t b = src.size(0), r = src.size(1), c = src.size(2);
+  const int64_t s0 = src.stride(0), s1 = src.stride(1), s2 = src.stride(2);
+  for (int64_t m = 0; m < b; ++m)
+    for (int64_t i = 0; i < r; ++i)
+      for (int64_t j = 0; j < c; ++j) *dst++ = p[m * s0 + i * s1 + j * s2];
+}
+
+}  // namespace
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> svd(const at::Tensor& A_in, bool full_matrices) {
   check_matrix(A_in, "svd", "A");
@@ -26,7 +41,6 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> svd(const at::Tensor& A_in, bool 
                                           batch_index_string(first, batch));
   };
   const bool small = M > 0 && N > 0 && use_small_path(M, N);
-  if (!small && Af.numel() > 0 && !at::isfinite(Af).all().item<bool>()) refuse_non_finite();
 
   const int64_t ku = full_matrices ? M : K, kv = full_matrices ? N : K;
   at::Tensor U = at::empty({b, M, ku}, A.options());
@@ -44,6 +58,15 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> svd(const at::Tensor& A_in, bool 
       scalar_t* s = S.data_ptr<scalar_t>();
       scalar_t* vh = Vh.data_ptr<scalar_t>();
       const int64_t bs = Af.stride(0), rs = Af.stride(1), cs = Af.stride(2);
+      if (!small) {
+        // A plain loop rather than isfinite().all(): a few microseconds fewer per call, more
+        // right after other work has flushed the caches.
+        bool ok = true;
+        for (int64_t m = 0; m < b && ok; ++m)
+          for (int64_t i = 0; i < M; ++i)
+            for (int64_t j = 0; j < N; ++j) ok &= std::isfinite(a[m * bs + i * rs + j * cs]);
+        if (!ok) refuse_non_finite();
+      }
       for_each_chunk(b, 4 * M * N * K, [&](int64_t begin, int64_t end) {
         if (small) {
           if (!small_svd<scalar_t>(a + begin * bs, bs, rs, cs, end - begin, M, N, full_matrices,
@@ -52,9 +75,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> svd(const at::Tensor& A_in, bool 
         } else {
           at::AutoDispatchBelowADInplaceOrView guard;
           auto [lu, ls, lvh] = at::linalg_svd(Af.narrow(0, begin, end - begin), full_matrices);
-          U.narrow(0, begin, end - begin).copy_(lu);
-          S.narrow(0, begin, end - begin).copy_(ls);
-          Vh.narrow(0, begin, end - begin).copy_(lvh);
+          // LAPACK's U and Vh are column-major: plain strided copies into the row-major outputs.
+          copy_matrices(lu, u + begin * M * ku);
+          copy_matrices(ls.unsqueeze(-1), s + begin * K);
+          copy_matrices(lvh, vh + begin * kv * N);
         }
         for (int64_t m = begin; m < end; ++m)
           normalize_signs<scalar_t>(u + m * M * ku, vh + m * kv * N, M, N, ku, kv);
