@@ -13,10 +13,10 @@
 // dU[:, k] or rows b of dVh[k]. A piece computes the table rows its group needs and writes its
 // blocks of the answer while they are hot. X1 and Y2 are symmetric in their last two indices
 // and X2 is Y1 transposed, so a piece computes (with register-blocked vector panels) only
-// the columns of X1/Y2 from its own 8-aligned diagonal block on, and copies the others and X2
+// the columns of X1/Y2 from its own 8-aligned diagonal block on, and takes the others and X2
 // from rows that earlier pieces of the same k left in the thread's scratch: the tables cost
 // about K^2 (M + N)^2 / 2 multiply-adds and the answer, O(K M N (M + N)), is written once.
-// Which entries are computed and which copied depends only on their position, so results are
+// Which entries are computed and which taken depends only on their position, so results are
 // bit-identical whatever the thread count or batch split.
 #include <cstdlib>
 #include <vector>
