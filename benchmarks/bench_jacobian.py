@@ -5,9 +5,9 @@ finite differences, and the cost of merely writing the output — measured in on
     python benchmarks/bench_jacobian.py --quick    # small sizes only
     python benchmarks/bench_jacobian.py --no-memory
 
-Times are medians, the methods of a shape measured interleaved (timing.compare); "x" columns
-are (their time) / (svd_jacobian time), so > 1 means svd_jacobian is faster; "floor" is
-svd_jacobian / fill (1 = as fast as writing the answer).
+Times are medians, each method timed in three rounds alternating with the others
+(timing.compare); "x" columns are (their time) / (svd_jacobian time), so > 1 means
+svd_jacobian is faster; "floor" is svd_jacobian / fill (1 = as fast as writing the answer).
 Peak memory is the growth of the peak RSS of a fresh process running one call (Linux). Each
 shape runs in its own process with glibc's mmap/trim thresholds raised (see main()), so that
 repeated calls reuse memory instead of page-faulting fresh pages.

@@ -31,7 +31,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> svd(const at::Tensor& A_in, bool 
   const int64_t b = Af.size(0);
 
   // Non-finite input would make LAPACK return garbage (or loop): refuse it, naming the
-  // first offending matrix. The fused kernel checks while it loads (no extra pass).
+  // first offending matrix. Each task checks its chunk (the fused kernel while it loads) and
+  // raises a flag; the error is built after the parallel loop.
   auto refuse_non_finite = [&] {
     const at::Tensor bad = at::isfinite(Af).logical_not().flatten(1).any(1);
     const int64_t first = bad.nonzero().select(1, 0)[0].item<int64_t>();
@@ -58,21 +59,22 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> svd(const at::Tensor& A_in, bool 
       scalar_t* s = S.data_ptr<scalar_t>();
       scalar_t* vh = Vh.data_ptr<scalar_t>();
       const int64_t bs = Af.stride(0), rs = Af.stride(1), cs = Af.stride(2);
-      if (!small) {
-        // A plain loop rather than isfinite().all(): a few microseconds fewer per call, more
-        // right after other work has flushed the caches.
-        bool ok = true;
-        for (int64_t m = 0; m < b && ok; ++m)
-          for (int64_t i = 0; i < M; ++i)
-            for (int64_t j = 0; j < N; ++j) ok &= std::isfinite(a[m * bs + i * rs + j * cs]);
-        if (!ok) refuse_non_finite();
-      }
       for_each_chunk(b, 4 * M * N * K, [&](int64_t begin, int64_t end) {
         if (small) {
           if (!small_svd<scalar_t>(a + begin * bs, bs, rs, cs, end - begin, M, N, full_matrices,
                                    u + begin * M * ku, s + begin * K, vh + begin * kv * N))
             finite.store(false);
         } else {
+          // The chunk is checked before LAPACK sees it (a plain loop: cheaper than
+          // isfinite().all(), most of all right after other work has flushed the caches).
+          bool ok = true;
+          for (int64_t m = begin; m < end; ++m)
+            for (int64_t i = 0; i < M; ++i)
+              for (int64_t j = 0; j < N; ++j) ok &= std::isfinite(a[m * bs + i * rs + j * cs]);
+          if (!ok) {
+            finite.store(false);
+            return;
+          }
           at::AutoDispatchBelowADInplaceOrView guard;
           auto [lu, ls, lvh] = at::linalg_svd(Af.narrow(0, begin, end - begin), full_matrices);
           // LAPACK's U and Vh are column-major: plain strided copies into the row-major outputs.

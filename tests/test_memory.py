@@ -131,7 +131,7 @@ def test_svd_jacobian_rss_flat():
         if i % 2:
             torch_svdjac.svd_jacobian(A3)  # the batched driver, one scratch buffer per task
         else:
-            torch_svdjac.svd_jacobian(A9[0])  # one matrix: tables and fill parallel over rows
+            torch_svdjac.svd_jacobian(A9[0])  # one matrix: its pieces (k, rows) in parallel
 
     _assert_rss_flat(step)
 
