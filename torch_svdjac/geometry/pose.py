@@ -136,11 +136,13 @@ def _rays(points: Tensor, K: Tensor) -> Tensor:
     return torch.cat([points, torch.ones_like(points[..., :1])], -1) @ torch.linalg.inv(K).mT
 
 
-def _chosen(Eflat: Tensor, points1: Tensor, points2: Tensor, K1: Tensor, K2: Tensor, fn=_candidates) -> Tensor:
-    """``fn`` (``_candidates`` or its Jacobian) of every E ``(B, 9)``, at the candidate cheirality picks."""
+def _chosen(Eflat: Tensor, points1: Tensor, points2: Tensor, K1: Tensor, K2: Tensor) -> Tuple[Tensor, Tensor]:
+    """The candidates of every E ``(B, 9)`` (``(B, 4, 12)``, differentiable) and the index
+    ``(B,)`` of the one cheirality picks."""
+    candidates = torch.func.vmap(_candidates)(Eflat)
     with torch.no_grad():
-        idx = _cheirality(torch.func.vmap(_candidates)(Eflat), _rays(points1, K1), _rays(points2, K2))
-    return torch.func.vmap(fn)(Eflat)[torch.arange(Eflat.shape[0]), idx]
+        idx = _cheirality(candidates.detach(), _rays(points1, K1), _rays(points2, K2))
+    return candidates, idx
 
 
 def relative_pose(E: Tensor, points1: Tensor, points2: Tensor, K1: Tensor, K2: Tensor) -> Tuple[Tensor, Tensor]:
@@ -161,7 +163,8 @@ def relative_pose(E: Tensor, points1: Tensor, points2: Tensor, K1: Tensor, K2: T
     K1, K2 = (K.expand(E.shape[0], 3, 3) for K in (K1, K2))
     Eflat = E.flatten(-2)
     Eflat = (2.0**0.5) * Eflat / Eflat.norm(dim=-1, keepdim=True)
-    y = _chosen(Eflat, points1, points2, K1, K2)
+    candidates, idx = _chosen(Eflat, points1, points2, K1, K2)
+    y = candidates[torch.arange(E.shape[0]), idx]
     return y[:, :9].reshape(-1, 3, 3), y[:, 9:]
 
 
@@ -215,8 +218,10 @@ def motion_with_covariance(E: Tensor, cov_E: Tensor, points1: Tensor, points2: T
     _check_pose_inputs(E, points1, points2, "motion_with_covariance")
     K1, K2 = (K.expand(E.shape[0], 3, 3) for K in (K1, K2))
     Eflat = E.flatten(-2)
-    y = _chosen(Eflat, points1, points2, K1, K2)
-    J = _chosen(Eflat, points1, points2, K1, K2, fn=torch.func.jacrev(_candidates))  # (B, 12, 9)
+    candidates, idx = _chosen(Eflat, points1, points2, K1, K2)
+    rows = torch.arange(E.shape[0])
+    y = candidates[rows, idx]
+    J = torch.func.vmap(torch.func.jacrev(_candidates))(Eflat)[rows, idx]  # (B, 12, 9)
     C = J @ cov_E @ J.mT
     return RelativePose(y[:, :9].reshape(-1, 3, 3), y[:, 9:], C[:, :9, :9], C[:, 9:, 9:])
 
