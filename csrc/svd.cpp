@@ -1,13 +1,96 @@
-// Forward SVD through ATen/LAPACK, parallel over the batch.
+// Forward SVD: the fused Jacobi kernels for small shapes, else LAPACK's ?gesdd (through
+// at::linalg_svd where torch does not export it), parallel over the batch.
+#include <algorithm>
 #include <atomic>
 #include <cmath>
+#include <limits>
+#include <vector>
+
+#include <ATen/record_function.h>
 
 #include "common.h"
 #include "ops.h"
 #include "small.h"
 
+// LAPACK's divide-and-conquer SVD, which torch's CPU builds link in (MKL in the x86-64 wheels)
+// and, where they export it, the svd calls directly.
+// Declared weak: where the symbol is missing, the svd falls back to at::linalg_svd.
+#if defined(__GNUC__) && defined(__ELF__)
+#define SVDJAC_HAVE_GESDD 1
+extern "C" {
+void dgesdd_(const char* jobz, const int* m, const int* n, double* a, const int* lda, double* s,
+             double* u, const int* ldu, double* vt, const int* ldvt, double* work, const int* lwork,
+             int* iwork, int* info) __attribute__((weak));
+void sgesdd_(const char* jobz, const int* m, const int* n, float* a, const int* lda, float* s,
+             float* u, const int* ldu, float* vt, const int* ldvt, float* work, const int* lwork,
+             int* iwork, int* info) __attribute__((weak));
+}
+#endif
+
 namespace svdjac {
 namespace {
+
+#ifdef SVDJAC_HAVE_GESDD
+template <typename T>
+struct Gesdd;
+template <>
+struct Gesdd<double> {
+  static bool available() { return dgesdd_ != nullptr; }
+  template <typename... Args>
+  static void call(Args... args) { dgesdd_(args...); }
+};
+template <>
+struct Gesdd<float> {
+  static bool available() { return sgesdd_ != nullptr; }
+  template <typename... Args>
+  static void call(Args... args) { sgesdd_(args...); }
+};
+
+// SVDs of matrices [begin, end) straight through ?gesdd (no ATen dispatch, allocation or
+// TensorIterator copies per call). LAPACK gets the column-major copy of A and the arguments
+// at::linalg_svd would pass, so the factors are the ones torch.linalg.svd computes; they are
+// transposed into the row-major outputs. Returns false at the first non-finite entry (nothing
+// is decomposed from there); `failed` gets the smallest index whose call did not converge.
+template <typename T>
+bool gesdd_chunk(const T* a, int64_t bs, int64_t rs, int64_t cs, int64_t begin, int64_t end,
+                 int M, int N, bool full_matrices, T* U, T* S, T* Vh, std::atomic<int64_t>& failed) {
+  const int K = std::min(M, N), ku = full_matrices ? M : K, kv = full_matrices ? N : K;
+  const char jobz = full_matrices ? 'A' : 'S';
+  std::vector<T> ac(static_cast<size_t>(M) * N), uc(static_cast<size_t>(M) * ku), vc(static_cast<size_t>(kv) * N);
+  std::vector<int> iwork(8 * static_cast<size_t>(K));
+  int info = 0, query = -1;
+  T size = T(0);
+  Gesdd<T>::call(&jobz, &M, &N, ac.data(), &M, S, uc.data(), &M, vc.data(), &kv, &size, &query,
+                 iwork.data(), &info);
+  const int lwork = std::max(1, static_cast<int>(std::ceil(size)));
+  std::vector<T> work(lwork);
+  for (int64_t m = begin; m < end; ++m) {
+    bool ok = true;
+    for (int j = 0; j < N; ++j)
+      for (int i = 0; i < M; ++i) {
+        const T v = a[m * bs + i * rs + j * cs];
+        ok &= std::isfinite(v);
+        ac[i + static_cast<size_t>(j) * M] = v;
+      }
+    if (!ok) return false;
+    Gesdd<T>::call(&jobz, &M, &N, ac.data(), &M, S + m * K, uc.data(), &M, vc.data(), &kv, work.data(),
+                   &lwork, iwork.data(), &info);
+    TORCH_INTERNAL_ASSERT(info >= 0, "svd(): ?gesdd rejected argument ", -info);
+    if (info > 0) {
+      int64_t seen = failed.load();
+      while (m < seen && !failed.compare_exchange_weak(seen, m)) {
+      }
+    }
+    T* u = U + m * M * ku;
+    for (int i = 0; i < M; ++i)
+      for (int c = 0; c < ku; ++c) u[i * ku + c] = uc[i + static_cast<size_t>(c) * M];
+    T* vh = Vh + m * kv * N;
+    for (int r = 0; r < kv; ++r)
+      for (int j = 0; j < N; ++j) vh[r * N + j] = vc[r + static_cast<size_t>(j) * kv];
+  }
+  return true;
+}
+#endif
 
 // dst (row-major, contiguous) = src, a (b, r, c) tensor of any strides.
 template <typename scalar_t>
@@ -42,6 +125,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> svd(const at::Tensor& A_in, bool 
                                           batch_index_string(first, batch));
   };
   const bool small = M > 0 && N > 0 && use_small_path(M, N);
+  // Which path ran, for the profiler (a tensor-free record costs a flag check when it is off).
+  RECORD_FUNCTION(small ? "svdjac::svd_jacobi" : "svdjac::svd_lapack", std::vector<c10::IValue>());
 
   const int64_t ku = full_matrices ? M : K, kv = full_matrices ? N : K;
   at::Tensor U = at::empty({b, M, ku}, A.options());
@@ -53,7 +138,14 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> svd(const at::Tensor& A_in, bool 
     Vh.copy_(at::eye(kv, N, A.options()).expand({b, kv, N}));
   } else {
     std::atomic<bool> finite{true};
+    std::atomic<int64_t> not_converged{b};
     AT_DISPATCH_FLOATING_TYPES(A.scalar_type(), "svd", [&] {
+      // ?gesdd directly where torch exports it and the sizes fit its 32-bit integers
+      // (a generous bound: its workspace is O(K^2 + M N)).
+      bool direct = false;
+#ifdef SVDJAC_HAVE_GESDD
+      direct = Gesdd<scalar_t>::available() && std::max(M, N) <= (int64_t(1) << 13);
+#endif
       const scalar_t* a = Af.const_data_ptr<scalar_t>();
       scalar_t* u = U.data_ptr<scalar_t>();
       scalar_t* s = S.data_ptr<scalar_t>();
@@ -64,6 +156,14 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> svd(const at::Tensor& A_in, bool 
           if (!small_svd<scalar_t>(a + begin * bs, bs, rs, cs, end - begin, M, N, full_matrices,
                                    u + begin * M * ku, s + begin * K, vh + begin * kv * N))
             finite.store(false);
+        } else if (direct) {
+#ifdef SVDJAC_HAVE_GESDD
+          if (!gesdd_chunk<scalar_t>(a, bs, rs, cs, begin, end, static_cast<int>(M), static_cast<int>(N),
+                                     full_matrices, u, s, vh, not_converged)) {
+            finite.store(false);
+            return;
+          }
+#endif
         } else {
           // The chunk is checked before LAPACK sees it (a plain loop: cheaper than
           // isfinite().all(), most of all right after other work has flushed the caches).
@@ -87,6 +187,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> svd(const at::Tensor& A_in, bool 
       });
     });
     if (!finite.load()) refuse_non_finite();
+    TORCH_CHECK(not_converged.load() == b, "svd(): LAPACK's divide-and-conquer SVD did not converge for argument 'A'",
+                batch.empty() ? std::string("")
+                              : " (the matrix at batch index " + batch_index_string(not_converged.load(), batch) + ")",
+                "; the input may be badly scaled or contain extreme values");
   }
   std::vector<int64_t> shape(batch.begin(), batch.end());
   auto with = [&](std::initializer_list<int64_t> core) {

@@ -164,9 +164,9 @@ class JacobianKernel {
   // Per-matrix scratch: Ut (K, M), V (N, K), E, F and the transposes of C+/2 and C-/2
   // (K, K), rho_u, rho_v (K).
   int64_t scratch_size() const { return K_ * M_ + N_ * K_ + 4 * K_ * K_ + 2 * K_; }
-  // Per-thread scratch: two coefficient panels (RB, K) and the tables of the current k:
-  // X1 (M, M), Y1 (M, N), Y2 (N, N).
-  int64_t piece_scratch_size() const { return 2 * RB * K_ + M_ * M_ + M_ * N_ + N_ * N_; }
+  // Per-thread scratch (Work below): two coefficient panels (RB, K) and the tables of the
+  // current k: X1 (M, M), Y1 (M, N) twice, Y2 (N, N).
+  int64_t piece_scratch_size() const { return 2 * RB * K_ + M_ * M_ + 2 * M_ * N_ + N_ * N_; }
   int64_t groups_u() const { return (M_ + RB - 1) / RB; }
   int64_t groups() const { return groups_u() + (N_ + RB - 1) / RB; }
   int64_t pieces() const { return K_ * groups(); }
@@ -198,25 +198,38 @@ class JacobianKernel {
 
   // Pieces [q0, q1) of the grid, q = k * groups() + g (after prepare). `work`: per-thread
   // scratch of piece_scratch_size(). A range that starts inside a k first recomputes the
-  // table rows of that k's earlier groups (without writing their blocks).
+  // table rows of that k's earlier groups (without writing their blocks). The loop is
+  // software-pipelined: the table rows of piece q + 1 are computed between the block writes
+  // of piece q, while the stores of q drain, so that compute does not leave the memory
+  // system idle (Y1 is double-buffered by the parity of k, because the first piece of k + 1
+  // writes Y1 rows that the last pieces of k still read).
   SVDJAC_INLINE void run(const Matrix<scalar_t>& x, const scalar_t* scratch, int64_t q0, int64_t q1,
                          scalar_t* work) const {
     if (MC && NC && q0 == 0 && q1 == pieces()) {
       // Compile-time sizes (a whole small matrix): one group per side, loops fully unrolled.
       static_assert(MC == NC && MC <= RB, "compile-time sizes are square and at most one group");
-      for (int64_t k = 0; k < MC; ++k) {
-        group<RB>(x, scratch, k, true, 0, work, true);
-        group<RB>(x, scratch, k, false, 0, work, true);
-        write_dS(x, scratch, k);
-      }
+      for (int64_t k = 0; k < MC; ++k)
+        for (const bool left : {true, false}) {
+          tables<RB>(x, scratch, k, left, 0, work, 0);
+          tables<RB>(x, scratch, k, left, 0, work, 1);
+          writes<RB>(x, scratch, k, left, 0, work, 0, RB);
+          if (left) write_dS(x, scratch, k);
+        }
       return;
     }
+    if (q0 >= q1) return;
     const int64_t G = groups();
+    for (int64_t h = q0 / G * G; h <= q0; ++h) {
+      piece_tables(x, scratch, h, work, 0);
+      piece_tables(x, scratch, h, work, 1);
+    }
     for (int64_t q = q0; q < q1; ++q) {
-      const int64_t k = q / G, g = q % G;
-      if (q == q0)
-        for (int64_t h = 0; h < g; ++h) piece(x, scratch, k, h, work, false);
-      piece(x, scratch, k, g, work, true);
+      const bool next = q + 1 < q1;
+      piece_writes(x, scratch, q, work, 0);
+      if (next) piece_tables(x, scratch, q + 1, work, 0);
+      piece_writes(x, scratch, q, work, 1);
+      if (next) piece_tables(x, scratch, q + 1, work, 1);
+      if (q % G == 0) write_dS(x, scratch, q / G);
     }
   }
 
@@ -236,19 +249,51 @@ class JacobianKernel {
     p.rho_v = p.rho_u + K_;
     return p;
   }
+  // Per-thread scratch: coefficient panels cx, cy (RB, K); X1 (M, M); Y1 (M, N) twice (by the
+  // parity of k); Y2 (N, N).
+  struct Work {
+    scalar_t *cx, *cy, *X1, *Y1, *Y2;
+  };
+  SVDJAC_INLINE Work work_layout(scalar_t* w, int64_t k) const {
+    const int64_t M = MC ? MC : M_, N = NC ? NC : N_, K = MC && NC ? std::min(MC, NC) : K_;
+    Work t;
+    t.cx = w;
+    t.cy = t.cx + RB * K;
+    t.X1 = t.cy + RB * K;
+    t.Y1 = t.X1 + M * M + (k & 1) * M * N;
+    t.Y2 = t.X1 + M * M + 2 * M * N;
+    return t;
+  }
 
-  SVDJAC_INLINE void piece(const Matrix<scalar_t>& x, const scalar_t* scratch, int64_t k, int64_t g,
-                           scalar_t* work, bool write) const {
-    const int64_t Gu = groups_u();
-    const bool left = g < Gu;  // rows a of dU, else rows b of dVh
+  // The rows of piece q = (k, g): the side, the first row and the row count.
+  struct Rows {
+    int64_t k, r0, count;
+    bool left;  // rows a of dU, else rows b of dVh
+  };
+  SVDJAC_INLINE Rows rows_of(int64_t q) const {
+    const int64_t G = groups(), Gu = groups_u(), k = q / G, g = q % G;
+    const bool left = g < Gu;
     const int64_t r0 = (left ? g : g - Gu) * RB;
-    const int64_t rows = std::min<int64_t>(RB, (left ? M_ : N_) - r0);
-    if (rows == RB) {
-      group<RB>(x, scratch, k, left, r0, work, write);
+    return {k, r0, std::min<int64_t>(RB, (left ? M_ : N_) - r0), left};
+  }
+
+  SVDJAC_INLINE void piece_tables(const Matrix<scalar_t>& x, const scalar_t* scratch, int64_t q,
+                                  scalar_t* work, int part) const {
+    const Rows p = rows_of(q);
+    if (p.count == RB) {
+      tables<RB>(x, scratch, p.k, p.left, p.r0, work, part);
     } else {
-      for (int64_t r = r0; r < r0 + rows; ++r) group<1>(x, scratch, k, left, r, work, write);
+      // One row at a time, each with its own slot of the coefficient panels (part 1 reads them).
+      for (int64_t r = 0; r < p.count; ++r) tables<1>(x, scratch, p.k, p.left, p.r0 + r, work, part, r);
     }
-    if (write && g == 0) write_dS(x, scratch, k);
+  }
+
+  // Blocks of the first (half 0) or the other (half 1) half of the rows of piece q.
+  SVDJAC_INLINE void piece_writes(const Matrix<scalar_t>& x, const scalar_t* scratch, int64_t q,
+                                  scalar_t* work, int half) const {
+    const Rows p = rows_of(q);
+    const int64_t mid = (p.count + 1) / 2;
+    writes<RB>(x, scratch, p.k, p.left, p.r0, work, half ? mid : 0, half ? p.count : mid);
   }
 
   SVDJAC_INLINE void write_dS(const Matrix<scalar_t>& x, const scalar_t* scratch, int64_t k) const {
@@ -259,52 +304,66 @@ class JacobianKernel {
       for (int64_t j = 0; j < N; ++j) o[i * N + j] = p.Ut[k * M + i] * x.Vh[k * N + j];
   }
 
-  // Rows r0 .. r0 + B of the tables of this k, and (write) of dU[:, k] (left) or dVh[k] (right):
-  //   left:  X1[k, a, :] = sum_m U_am (C+_mk/2 - rho_u) Ut[m, :] + rho_u e_a,
-  //          Y1[k, a, :] = sum_m U_am C-_mk/2 Vh[m, :],            dU[a, k] = X1 V_k^T + U_k Y1^T;
-  //   right: X2[k, b, :] = Y1[k, :, b],
-  //          Y2[k, b, :] = sum_m V_bm (C+_mk/2 - rho_v) Vh[m, :] + rho_v e_b,
-  //                                                               dVh[k, b] = X2 V_k^T + U_k Y2^T.
+  // Rows r0 .. r0 + B of the tables of this k (coefficient panels at row `slot` of cx, cy):
+  //   left:  X1[k, a, :] = sum_m U_am (C+_mk/2 - rho_u) Ut[m, :] + rho_u e_a   (part 0),
+  //          Y1[k, a, :] = sum_m U_am C-_mk/2 Vh[m, :]                        (part 1);
+  //   right: Y2[k, b, :] = sum_m V_bm (C+_mk/2 - rho_v) Vh[m, :] + rho_v e_b   (part 0).
   // Columns of X1 / Y2 left of c0 (the 8-aligned start of the rows' diagonal block) are not
   // computed but taken from the rows above, which earlier groups of this k computed (read in
-  // place for X1, copied for Y2); X2 is read in place from Y1.
+  // place for X1 by writes(), copied here for Y2).
   template <int B>
-  SVDJAC_INLINE void group(const Matrix<scalar_t>& x, const scalar_t* scratch, int64_t k, bool left,
-                           int64_t r0, scalar_t* work, bool write) const {
+  SVDJAC_INLINE void tables(const Matrix<scalar_t>& x, const scalar_t* scratch, int64_t k, bool left,
+                            int64_t r0, scalar_t* work, int part, int64_t slot = 0) const {
     const int64_t M = MC ? MC : M_, N = NC ? NC : N_, K = MC && NC ? std::min(MC, NC) : K_;
     Layout p = layout(const_cast<scalar_t*>(scratch));
-    scalar_t *cx = work, *cy = cx + RB * K, *X1 = cy + RB * K, *Y1 = X1 + M * M, *Y2 = Y1 + M * N;
+    Work t = work_layout(work, k);
+    t.cx += slot * K;
+    t.cy += slot * K;
+    const scalar_t* src = (left ? x.U : p.V) + r0 * K;
+    if (part == 1) {
+      if (left) rows_times<B>(t.Y1 + r0 * N, N, t.cy, x.Vh, N, N, K);
+      return;
+    }
     const scalar_t rho = left ? p.rho_u[k] : p.rho_v[k];
-    const scalar_t *src = (left ? x.U : p.V) + r0 * K, *cp = p.cp + k * K, *cm = p.cm + k * K;
+    const scalar_t *cp = p.cp + k * K, *cm = p.cm + k * K;
     const int64_t c0 = MC && NC ? 0 : r0 / 8 * 8;  // compile-time sizes are below 8
     // The symmetric table of this side (X1 or Y2), its size L, and the rows' coefficients.
-    scalar_t* T = left ? X1 : Y2;
+    scalar_t* T = left ? t.X1 : t.Y2;
     const int64_t L = left ? M : N;
     for (int r = 0; r < B; ++r)
       for (int64_t m = 0; m < K; ++m) {
         const scalar_t v = src[r * K + m];
-        cx[r * K + m] = v * (cp[m] - rho);
-        if (left) cy[r * K + m] = v * cm[m];
+        t.cx[r * K + m] = v * (cp[m] - rho);
+        if (left) t.cy[r * K + m] = v * cm[m];
       }
-    rows_times<B>(T + r0 * L + c0, L, cx, (left ? p.Ut : x.Vh) + c0, L, L - c0, K);
+    rows_times<B>(T + r0 * L + c0, L, t.cx, (left ? p.Ut : x.Vh) + c0, L, L - c0, K);
     for (int r = 0; r < B; ++r) {
-      scalar_t* t = T + (r0 + r) * L;
-      t[r0 + r] += rho;
-      // Y2 rows are read whole by block(); X1 rows left of c0 are read from the rows above.
+      scalar_t* row = T + (r0 + r) * L;
+      row[r0 + r] += rho;
+      // Y2 rows are read whole by writes(); X1 rows left of c0 are read from the rows above.
       if (!left)
-        for (int64_t j = 0; j < c0; ++j) t[j] = T[j * L + r0 + r];
+        for (int64_t j = 0; j < c0; ++j) row[j] = T[j * L + r0 + r];
     }
-    if (left) rows_times<B>(Y1 + r0 * N, N, cy, x.Vh, N, N, K);
-    if (!write) return;
+  }
+
+  // Blocks of rows r0 + r, r_begin <= r < r_end, of dU[:, k] (left) or dVh[k] (right):
+  //   dU[a, k] = X1 V_k^T + U_k Y1^T,   dVh[k, b] = X2 V_k^T + U_k Y2^T with X2[k, b, :] = Y1[k, :, b].
+  template <int B>
+  SVDJAC_INLINE void writes(const Matrix<scalar_t>& x, const scalar_t* scratch, int64_t k, bool left,
+                            int64_t r0, scalar_t* work, int64_t r_begin, int64_t r_end) const {
+    const int64_t M = MC ? MC : M_, N = NC ? NC : N_, K = MC && NC ? std::min(MC, NC) : K_;
+    Layout p = layout(const_cast<scalar_t*>(scratch));
+    const Work t = work_layout(work, k);
     const scalar_t *V = x.Vh + k * N, *Uk = p.Ut + k * M;
-    for (int r = 0; r < B; ++r) {
+    for (int64_t r = r_begin; r < r_end; ++r) {
       const int64_t row = r0 + r;
       if (left) {
+        const int64_t c0 = MC && NC ? 0 : row / 8 * 8;
         scalar_t* o = x.dU + (row * K + k) * M * N;
-        block(o, X1 + row, M, Y1 + row * N, V, Uk, 0, c0, N);    // X1[k, row, i] = X1[k, i, row]
-        block(o, X1 + row * M, 1, Y1 + row * N, V, Uk, c0, M, N);
+        block(o, t.X1 + row, M, t.Y1 + row * N, V, Uk, 0, c0, N);    // X1[k, row, i] = X1[k, i, row]
+        block(o, t.X1 + row * M, 1, t.Y1 + row * N, V, Uk, c0, M, N);
       } else {
-        block(x.dVh + (k * N + row) * M * N, Y1 + row, N, Y2 + row * N, V, Uk, 0, M, N);  // X2 = Y1^T
+        block(x.dVh + (k * N + row) * M * N, t.Y1 + row, N, t.Y2 + row * N, V, Uk, 0, M, N);  // X2 = Y1^T
       }
     }
   }

@@ -112,7 +112,7 @@ def test_switch(kernel_path):
 
 
 def test_path_switch_changes_kernels(gen):
-    """The profiler sees LAPACK (aten::linalg_svd) under "lapack" only."""
+    """The profiler sees the fused Jacobi kernel under "auto" and LAPACK under "lapack" only."""
     A = torch.randn(3, 3, generator=gen, dtype=torch.float64)
     names = {}
     before = torch_svdjac.get_path()
@@ -122,5 +122,5 @@ def test_path_switch_changes_kernels(gen):
             torch_svdjac.svd(A)
         names[path] = {e.name for e in prof.events()}
     torch_svdjac.set_path(before)
-    assert "svdjac::svd" in names["auto"] and "aten::linalg_svd" not in names["auto"]
-    assert "aten::linalg_svd" in names["lapack"]
+    assert "svdjac::svd_jacobi" in names["auto"] and "svdjac::svd_lapack" not in names["auto"]
+    assert "svdjac::svd_lapack" in names["lapack"] and "svdjac::svd_jacobi" not in names["lapack"]

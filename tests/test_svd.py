@@ -31,6 +31,24 @@ def test_matches_torch(gen, shape, full_matrices, dtype):
     assert bool((S[..., :-1] >= S[..., 1:]).all())
 
 
+@pytest.mark.parametrize("shape", [(9, 9), (12, 10), (10, 12), (32, 32), (40, 17)])
+@pytest.mark.parametrize("full_matrices", [False, True])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_lapack_path_reproduces_torch(gen, shape, full_matrices, dtype):
+    """Above the fused kernels' sizes the svd calls LAPACK's ?gesdd itself, with the arguments
+    torch.linalg.svd passes: on a single matrix the factors are torch's, bit for bit, up to the
+    sign convention (a transposed or misplaced factor fails this)."""
+    A = torch.randn(shape, generator=gen, dtype=torch.float64).to(dtype)[:, : shape[1]]
+    U, S, Vh = torch_svdjac.svd(A, full_matrices=full_matrices)
+    U2, S2, Vh2 = torch.linalg.svd(A, full_matrices=full_matrices)
+    assert torch.equal(S, S2)
+    K = S.shape[0]
+    su = torch.sign((U * U2).sum(0))  # nonzero: each column matches its twin up to sign
+    sv = torch.sign((Vh * Vh2).sum(1))
+    assert torch.equal(su[:K], sv[:K])  # u_k and v_k flip together
+    assert torch.equal(U, U2 * su) and torch.equal(Vh, Vh2 * sv[:, None])
+
+
 def test_result_is_named_tuple(gen):
     A = torch.randn(4, 3, generator=gen, dtype=torch.float64)
     out = torch_svdjac.svd(A)
