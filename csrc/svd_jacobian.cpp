@@ -18,7 +18,10 @@
 // about K^2 (M + N)^2 / 2 multiply-adds and the answer, O(K M N (M + N)), is written once.
 // Which entries are computed and which taken depends only on their position, so results are
 // bit-identical whatever the thread count or batch split.
+#include <atomic>
+#include <cstdint>
 #include <cstdlib>
+#include <memory>
 #include <vector>
 
 #include "common.h"
@@ -393,6 +396,53 @@ SVDJAC_HOT_FMA void jacobian_pieces(const Kernel& kernel, const Matrix<scalar_t>
   kernel.run(x, scratch, q0, q1, piece);
 }
 
+// [0, K) split into one contiguous range per thread, each range [next, end) one atomic word,
+// so that its owner (from the front) and helpers (from the back) never take the same k.
+class KRanges {
+ public:
+  KRanges(int64_t ranges, int64_t K) : n_(ranges), r_(new std::atomic<uint64_t>[ranges]) {
+    for (int64_t t = 0; t < n_; ++t) r_[t].store(pack(t * K / n_, (t + 1) * K / n_));
+  }
+  bool take_front(int64_t t, int64_t& k) {
+    uint64_t cur = r_[t].load();
+    for (;;) {
+      const uint64_t next = cur & kLow, end = cur >> 32;
+      if (next >= end) return false;
+      if (r_[t].compare_exchange_weak(cur, pack(next + 1, end))) {
+        k = static_cast<int64_t>(next);
+        return true;
+      }
+    }
+  }
+  // From the back of the range with the most k's left; false when all are empty.
+  bool take_back(int64_t& k) {
+    for (;;) {
+      int64_t best = -1;
+      uint64_t most = 0;
+      for (int64_t t = 0; t < n_; ++t) {
+        const uint64_t cur = r_[t].load(), next = cur & kLow, end = cur >> 32;
+        if (end > next && end - next > most) {
+          most = end - next;
+          best = t;
+        }
+      }
+      if (best < 0) return false;
+      uint64_t cur = r_[best].load();
+      const uint64_t next = cur & kLow, end = cur >> 32;
+      if (next < end && r_[best].compare_exchange_weak(cur, pack(next, end - 1))) {
+        k = static_cast<int64_t>(end - 1);
+        return true;
+      }
+    }
+  }
+
+ private:
+  static constexpr uint64_t kLow = 0xffffffffu;
+  static uint64_t pack(uint64_t next, uint64_t end) { return (end << 32) | next; }
+  int64_t n_;
+  std::unique_ptr<std::atomic<uint64_t>[]> r_;
+};
+
 }  // namespace
 
 std::tuple<Tensor, Tensor, Tensor> svd_jacobian(const Tensor& U_in, const Tensor& S_in,
@@ -429,16 +479,36 @@ std::tuple<Tensor, Tensor, Tensor> svd_jacobian(const Tensor& U_in, const Tensor
                                         scratch.data(), piece.data());
           });
         } else {
-          // One (large) matrix: its pieces in parallel, split evenly (contiguous ranges of k
-          // write contiguous runs of dU and dVh: faster than handing out k's one by one).
+          // One (large) matrix: its pieces in parallel.
           std::vector<scalar_t> scratch(kernel.scratch_size());
           const Matrix<scalar_t> x{u, sv, vh, du, ds, dvh};
           kernel.prepare(x, scratch.data());
-          const int64_t grain = std::max<int64_t>(1, (int64_t(1) << 16) / kernel.piece_work());
-          at::parallel_for(0, kernel.pieces(), grain, [&](int64_t q0, int64_t q1) {
-            std::vector<scalar_t> work(kernel.piece_scratch_size());
-            jacobian_pieces<scalar_t>(kernel, x, scratch.data(), q0, q1, work.data());
-          });
+          const int64_t threads = at::get_num_threads(), G = kernel.groups();
+          if (threads > 1 && K >= 4 * threads) {
+            // Whole k's, balanced: thread t takes the k's of its contiguous range from the
+            // front, then takes k's from the back of the fullest other range. Contiguous k's
+            // write contiguous runs of dU and dVh (faster than dealing k's out one by one),
+            // and a core slowed by other load is helped out instead of waited for.
+            KRanges ranges(threads, K);
+            at::parallel_for(0, threads, 1, [&](int64_t t0, int64_t t1) {
+              std::vector<scalar_t> work(kernel.piece_scratch_size());
+              auto pieces_of = [&](int64_t k) {
+                jacobian_pieces<scalar_t>(kernel, x, scratch.data(), k * G, (k + 1) * G, work.data());
+              };
+              int64_t k;
+              for (int64_t t = t0; t < t1; ++t)
+                while (ranges.take_front(t, k)) pieces_of(k);
+              while (ranges.take_back(k)) pieces_of(k);
+            });
+          } else {
+            // Few k's per thread: the pieces split evenly (a range that starts inside a k
+            // recomputes that k's earlier table rows).
+            const int64_t grain = std::max<int64_t>(1, (int64_t(1) << 16) / kernel.piece_work());
+            at::parallel_for(0, kernel.pieces(), grain, [&](int64_t q0, int64_t q1) {
+              std::vector<scalar_t> work(kernel.piece_scratch_size());
+              jacobian_pieces<scalar_t>(kernel, x, scratch.data(), q0, q1, work.data());
+            });
+          }
         }
       };
       if (M == 3 && N == 3) {

@@ -105,11 +105,13 @@ def test_both_vector_widths_match_reference(vector_bytes):
 
 
 def test_bit_identical_across_thread_counts(gen):
-    # One matrix is split into pieces (k, group of rows): with 3 and 5 threads some threads
-    # start inside a k, on a group of rows of dU or of dVh, and recompute the earlier groups'
-    # table rows (36 k x 19 groups; 5 threads start at pieces 137, 274, 411, 548).
-    single = torch.randn(40, 36, generator=gen, dtype=torch.float64)
-    for A in (torch.randn(500, 3, 3, generator=gen, dtype=torch.float64), torch.randn(20, 10, 10, generator=gen, dtype=torch.float64), single):
+    # One matrix with K >= 4 threads is split by whole k's, which threads take from their own
+    # range and from the back of others' (timing-dependent). With fewer k's (40 x 7) the
+    # pieces (k, group of rows) are split evenly: with 2, 3 and 5 threads some threads start
+    # inside a k, on a group of rows of dU (pieces 42, 28, 17, 51, 68) or of dVh (piece 34 of
+    # 5 threads), and recompute the earlier groups' table rows (7 k x 12 groups).
+    singles = [torch.randn(40, 36, generator=gen, dtype=torch.float64), torch.randn(40, 7, generator=gen, dtype=torch.float64)]
+    for A in (torch.randn(500, 3, 3, generator=gen, dtype=torch.float64), torch.randn(20, 10, 10, generator=gen, dtype=torch.float64), *singles):
         outs = []
         for threads in (1, 2, 3, 5):
             torch.set_num_threads(threads)
