@@ -29,6 +29,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> svd_jacobian(const at::Tensor& U,
                                                             const at::Tensor& Vh,
                                                             std::optional<double> tol);
 
+// The thin SVD of A and its full Jacobian in one call: svd(A, false) then svd_jacobian, with
+// the output's first lines written while LAPACK runs.
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> svd_with_jacobian(
+    const at::Tensor& A, std::optional<double> tol);
+
 // Checks U, S, Vh against each other; returns (M, N, K).
 std::tuple<int64_t, int64_t, int64_t> check_factors(const at::Tensor& U, const at::Tensor& S,
                                                     const at::Tensor& Vh, bool full_matrices,

@@ -26,6 +26,9 @@ TORCH_LIBRARY(svdjac, m) {
   m.def("_set_path(int path) -> ()", [](int64_t path) { svdjac::set_path(path); });
   m.def("_get_path() -> int", []() { return svdjac::get_path(); });
   m.def("svd_jacobian(Tensor U, Tensor S, Tensor Vh, float? tol) -> (Tensor dU, Tensor dS, Tensor dVh)");
+  m.def(
+      "svd_with_jacobian(Tensor A, float? tol) "
+      "-> (Tensor U, Tensor S, Tensor Vh, Tensor dU, Tensor dS, Tensor dVh)");
 }
 
 TORCH_LIBRARY_IMPL(svdjac, CPU, m) {
@@ -33,4 +36,5 @@ TORCH_LIBRARY_IMPL(svdjac, CPU, m) {
   m.impl("svd_backward", &svdjac::svd_backward);
   m.impl("svd_jvp", &svdjac::svd_jvp);
   m.impl("svd_jacobian", &svdjac::svd_jacobian);
+  m.impl("svd_with_jacobian", &svdjac::svd_with_jacobian);
 }

@@ -21,6 +21,7 @@
 #include <atomic>
 #include <cstdint>
 #include <cstdlib>
+#include <cstring>
 #include <memory>
 #include <vector>
 
@@ -443,26 +444,11 @@ class KRanges {
   std::unique_ptr<std::atomic<uint64_t>[]> r_;
 };
 
-}  // namespace
-
-std::tuple<Tensor, Tensor, Tensor> svd_jacobian(const Tensor& U_in, const Tensor& S_in,
-                                                const Tensor& Vh_in, std::optional<double> tol) {
-  int64_t M, N, K;
-  std::tie(M, N, K) = check_factors(U_in, S_in, Vh_in, false, "svd_jacobian");
-  std::vector<int64_t> batch(U_in.sizes().begin(), U_in.sizes().end() - 2);
-  auto with = [&](std::initializer_list<int64_t> core) {
-    std::vector<int64_t> s = batch;
-    s.insert(s.end(), core);
-    return s;
-  };
-  const Tensor U = flatten_batch(U_in.detach(), 2).contiguous();
-  const Tensor S = flatten_batch(S_in.detach(), 1).contiguous();
-  const Tensor Vh = flatten_batch(Vh_in.detach(), 2).contiguous();
-  const int64_t b = U.size(0);
-  Tensor dU = at::empty({b, M, K, M, N}, U.options());
-  Tensor dS = at::empty({b, K, M, N}, U.options());
-  Tensor dVh = at::empty({b, K, N, M, N}, U.options());
-
+// The kernel on flattened contiguous factors U (b, M, K), S (b, K), Vh (b, K, N) into
+// dU (b, M, K, M, N), dS (b, K, M, N), dVh (b, K, N, M, N).
+void jacobian_into(const Tensor& U, const Tensor& S, const Tensor& Vh, std::optional<double> tol,
+                   Tensor& dU, Tensor& dS, Tensor& dVh) {
+  const int64_t b = U.size(0), M = U.size(1), K = U.size(2), N = Vh.size(2);
   if (b > 0 && K > 0) {
     AT_DISPATCH_FLOATING_TYPES(U.scalar_type(), "svd_jacobian", [&] {
       const scalar_t *u = U.const_data_ptr<scalar_t>(), *sv = S.const_data_ptr<scalar_t>(),
@@ -520,7 +506,84 @@ std::tuple<Tensor, Tensor, Tensor> svd_jacobian(const Tensor& U_in, const Tensor
       }
     });
   }
+}
+
+// Writes zeros over the first k's of range t of `threads` (about `bytes` of dU, dS, dVh, in
+// the order the kernel writes them), so that the thread that takes them finds their lines in
+// its cache, already owned.
+template <typename scalar_t>
+void pretouch(scalar_t* du, scalar_t* ds, scalar_t* dvh, int64_t M, int64_t N, int64_t K,
+              int64_t t, int64_t threads, int64_t bytes) {
+  const int64_t MN = M * N, per_k = MN * (M + N + 1) * int64_t(sizeof(scalar_t));
+  const int64_t k0 = t * K / threads, k1 = std::min((t + 1) * K / threads, k0 + bytes / per_k);
+  for (int64_t k = k0; k < k1; ++k) {
+    for (int64_t a = 0; a < M; ++a) std::memset(du + (a * K + k) * MN, 0, MN * sizeof(scalar_t));
+    std::memset(ds + k * MN, 0, MN * sizeof(scalar_t));
+    std::memset(dvh + k * N * MN, 0, N * MN * sizeof(scalar_t));
+  }
+}
+
+}  // namespace
+
+std::tuple<Tensor, Tensor, Tensor> svd_jacobian(const Tensor& U_in, const Tensor& S_in,
+                                                const Tensor& Vh_in, std::optional<double> tol) {
+  int64_t M, N, K;
+  std::tie(M, N, K) = check_factors(U_in, S_in, Vh_in, false, "svd_jacobian");
+  std::vector<int64_t> batch(U_in.sizes().begin(), U_in.sizes().end() - 2);
+  auto with = [&](std::initializer_list<int64_t> core) {
+    std::vector<int64_t> s = batch;
+    s.insert(s.end(), core);
+    return s;
+  };
+  const Tensor U = flatten_batch(U_in.detach(), 2).contiguous();
+  const Tensor S = flatten_batch(S_in.detach(), 1).contiguous();
+  const Tensor Vh = flatten_batch(Vh_in.detach(), 2).contiguous();
+  const int64_t b = U.size(0);
+  Tensor dU = at::empty({b, M, K, M, N}, U.options());
+  Tensor dS = at::empty({b, K, M, N}, U.options());
+  Tensor dVh = at::empty({b, K, N, M, N}, U.options());
+  jacobian_into(U, S, Vh, tol, dU, dS, dVh);
   return {dU.view(with({M, K, M, N})), dS.view(with({K, M, N})), dVh.view(with({K, N, M, N}))};
+}
+
+std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> svd_with_jacobian(const Tensor& A_in,
+                                                                            std::optional<double> tol) {
+  check_matrix(A_in, "svd_with_jacobian", "A");
+  const Tensor A = A_in.detach();
+  const int64_t M = A.size(-2), N = A.size(-1), K = std::min(M, N);
+  std::vector<int64_t> batch(A.sizes().begin(), A.sizes().end() - 2);
+  auto with = [&](std::initializer_list<int64_t> core) {
+    std::vector<int64_t> s = batch;
+    s.insert(s.end(), core);
+    return s;
+  };
+  const int64_t b = c10::multiply_integers(batch);
+  Tensor dU = at::empty({b, M, K, M, N}, A.options());
+  Tensor dS = at::empty({b, K, M, N}, A.options());
+  Tensor dVh = at::empty({b, K, N, M, N}, A.options());
+  Tensor U, S, Vh;
+  const int64_t threads = at::get_num_threads();
+  if (b == 1 && threads > 1 && K >= 4 * threads && !at::in_parallel_region()) {
+    // One large matrix: LAPACK runs on one thread (it would not use more at these sizes) while
+    // the others write zeros over the first k's they will take, which then cost them no trip
+    // to memory (bounded to 1.5 MB, within a core's L2 cache).
+    at::parallel_for(0, threads, 1, [&](int64_t t0, int64_t t1) {
+      for (int64_t t = t0; t < t1; ++t) {
+        if (t == 0) {
+          std::tie(U, S, Vh) = svdjac::svd(A, false);
+        } else {
+          AT_DISPATCH_FLOATING_TYPES(A.scalar_type(), "svd_with_jacobian", [&] {
+            pretouch(dU.data_ptr<scalar_t>(), dS.data_ptr<scalar_t>(), dVh.data_ptr<scalar_t>(), M, N, K, t,
+                     threads, int64_t(3) << 19);
+          });
+        }
+      }
+    });
+  } else {
+    std::tie(U, S, Vh) = svdjac::svd(A, false);
+  }
+  jacobian_into(flatten_batch(U, 2), flatten_batch(S, 1), flatten_batch(Vh, 2), tol, dU, dS, dVh);
+  return {U, S, Vh, dU.view(with({M, K, M, N})), dS.view(with({K, M, N})), dVh.view(with({K, N, M, N}))};
 }
 
 }  // namespace svdjac

@@ -1,4 +1,5 @@
 """svd_jacobian (DESIGN.md D7) and finite_difference_jacobian (D9)."""
+import math
 import os
 import subprocess
 import sys
@@ -77,6 +78,31 @@ def test_opcheck(gen):
         U, S, Vh = torch_svdjac.svd(A)
         for tol in (None, 1e-3):
             torch.library.opcheck(torch.ops.svdjac.svd_jacobian.default, (U, S, Vh, tol))
+            torch.library.opcheck(torch.ops.svdjac.svd_with_jacobian.default, (A, tol))
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3])
+@pytest.mark.parametrize("shape", [(32, 32), (40, 13), (13, 40), (3, 12, 9), (1, 20, 20)])
+def test_fused_op_equals_svd_then_jacobian(gen, threads, shape):
+    """svd_with_jacobian (one matrix with enough k's: LAPACK on one thread while the others
+    pre-write the first blocks of theirs) returns exactly svd followed by svd_jacobian: the
+    pre-written zeros are all overwritten."""
+    torch.set_num_threads(threads)
+    A = torch.randn(shape, generator=gen, dtype=torch.float64)
+    fused = torch.ops.svdjac.svd_with_jacobian(A, None)
+    U, S, Vh = torch.ops.svdjac.svd(A, False)
+    for a, b in zip(fused, (U, S, Vh, *torch.ops.svdjac.svd_jacobian(U, S, Vh, None))):
+        assert a.shape == b.shape and torch.equal(a, b)
+
+
+def test_fused_op_refuses_non_finite_one_matrix():
+    """The error raised on LAPACK's thread inside the fused op's parallel region reaches the
+    caller as the usual ValueError."""
+    torch.set_num_threads(2)
+    A = torch.ones(32, 32, dtype=torch.float64)
+    A[5, 7] = math.nan
+    with pytest.raises(ValueError, match=r"svd_jacobian\(\): argument 'A' contains non-finite values"):
+        torch_svdjac.svd_jacobian(A)
 
 
 @pytest.mark.parametrize("vector_bytes", ["32", "64"])

@@ -66,6 +66,11 @@ def svd_jacobian(U: Tensor, S: Tensor, Vh: Tensor, tol: Optional[float]) -> Tupl
     return _ops.svd_jacobian.default(U, S, Vh, tol)
 
 
+def svd_with_jacobian(A: Tensor, tol: Optional[float]) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """``(U, S, Vh, dU, dS, dVh)``: :func:`svd` (thin) and :func:`svd_jacobian` in one call."""
+    return _ops.svd_with_jacobian.default(A, tol)
+
+
 # ----------------------------------------------------------------------------- fake kernels
 def _factor_shapes(A_shape, full_matrices):
     *batch, M, N = A_shape
@@ -99,6 +104,12 @@ def _svd_jacobian_fake(U, S, Vh, tol):
     *batch, M, K = U.shape
     N = Vh.shape[-1]
     return U.new_empty((*batch, M, K, M, N)), U.new_empty((*batch, K, M, N)), U.new_empty((*batch, K, N, M, N))
+
+
+@torch.library.register_fake("svdjac::svd_with_jacobian")
+def _svd_with_jacobian_fake(A, tol):
+    U, S, Vh = _svd_fake(A, False)
+    return (U, S, Vh, *_svd_jacobian_fake(U, S, Vh, tol))
 
 
 # ----------------------------------------------------------------------------- vmap rules
@@ -137,6 +148,11 @@ def _svd_jvp_vmap(info, in_dims, dA, U, S, Vh, full_matrices, tol):
 def _svd_jacobian_vmap(info, in_dims, U, S, Vh, tol):
     args = [_to_front(x, d, info.batch_size) for x, d in zip((U, S, Vh), in_dims)]
     return svd_jacobian(*args, tol), (0, 0, 0)
+
+
+@torch.library.register_vmap("svdjac::svd_with_jacobian")
+def _svd_with_jacobian_vmap(info, in_dims, A, tol):
+    return svd_with_jacobian(_to_front(A, in_dims[0], info.batch_size), tol), (0,) * 6
 
 
 set_path(os.environ.get("SVDJAC_PATH", "auto"))

@@ -99,8 +99,7 @@ def svd_jacobian(
     with _as_op("svd_jacobian"):
         if _use_kernels(A):
             # Nothing will differentiate the result: skip the autograd.Function around the SVD.
-            U, S, Vh = _ops.svd(A, False)
-            dU, dS, dVh = _ops.svd_jacobian(U, S, Vh, tol)
+            U, S, Vh, dU, dS, dVh = _ops.svd_with_jacobian(A, tol)
         else:
             U, S, Vh = svd(A, degenerate_tol=tol)
             dU, dS, dVh = reference.svd_jacobian(U, S, Vh, tol)
