@@ -566,7 +566,7 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> svd_with_jacobian(con
   if (b == 1 && threads > 1 && K >= 4 * threads && !at::in_parallel_region()) {
     // One large matrix: LAPACK runs on one thread (it would not use more at these sizes) while
     // the others write zeros over the first k's they will take, which then cost them no trip
-    // to memory (bounded to 1.5 MB, within a core's L2 cache).
+    // to memory (whole k's within 2 MB, the L2 cache of a core here).
     at::parallel_for(0, threads, 1, [&](int64_t t0, int64_t t1) {
       for (int64_t t = t0; t < t1; ++t) {
         if (t == 0) {
@@ -574,7 +574,7 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> svd_with_jacobian(con
         } else {
           AT_DISPATCH_FLOATING_TYPES(A.scalar_type(), "svd_with_jacobian", [&] {
             pretouch(dU.data_ptr<scalar_t>(), dS.data_ptr<scalar_t>(), dVh.data_ptr<scalar_t>(), M, N, K, t,
-                     threads, int64_t(3) << 19);
+                     threads, int64_t(1) << 21);
           });
         }
       }

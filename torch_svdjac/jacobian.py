@@ -43,7 +43,7 @@ def jacobian_nbytes(shape, dtype: torch.dtype) -> int:
     """Bytes of the (dU, dS, dVh) of :func:`svd_jacobian` for an input of ``shape``."""
     *batch, M, N = shape
     K = min(M, N)
-    return math.prod(batch) * K * M * N * (M + 1 + N) * torch.empty((), dtype=dtype).element_size()
+    return math.prod(batch) * K * M * N * (M + 1 + N) * dtype.itemsize
 
 
 def svd_jacobian(
