@@ -17,12 +17,18 @@ import json
 import os
 import subprocess
 import sys
+import warnings
 
 import torch
 from timing import compare
 
 import torch_svdjac
 from torch_svdjac.jacobian import jacobian_nbytes
+
+
+# torch's forward-mode AD (jacfwd) scripts its own decompositions on first use, and
+# torch.jit.script warns that it is deprecated: torch's business, not this table's.
+warnings.filterwarnings("ignore", message=r"`torch\.jit\.script` is deprecated", category=FutureWarning)
 
 
 def svd_tuple(A):
