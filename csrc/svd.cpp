@@ -4,6 +4,7 @@
 #include <atomic>
 #include <cmath>
 #include <limits>
+#include <type_traits>
 #include <vector>
 
 #include <ATen/record_function.h>
@@ -62,7 +63,10 @@ bool gesdd_chunk(const T* a, int64_t bs, int64_t rs, int64_t cs, int64_t begin, 
   T size = T(0);
   Gesdd<T>::call(&jobz, &M, &N, ac.data(), &M, S, uc.data(), &M, vc.data(), &kv, &size, &query,
                  iwork.data(), &info);
-  const int lwork = std::max(1, static_cast<int>(std::ceil(size)));
+  // The size comes back as a T: in float, sizes above 2^24 may be rounded down; a small
+  // margin covers that (double gets exactly the size torch would pass).
+  const double need = std::is_same_v<T, float> ? double(size) * (1 + 1e-6) : double(size);
+  const int lwork = std::max(1, static_cast<int>(std::ceil(need)));
   std::vector<T> work(lwork);
   for (int64_t m = begin; m < end; ++m) {
     bool ok = true;
