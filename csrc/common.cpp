@@ -39,6 +39,12 @@ std::string batch_index_string(int64_t flat, at::IntArrayRef batch) {
   return out.str();
 }
 
+std::vector<int64_t> batch_shape(const at::Tensor& t, int64_t core, std::initializer_list<int64_t> dims) {
+  std::vector<int64_t> shape(t.sizes().begin(), t.sizes().end() - core);
+  shape.insert(shape.end(), dims);
+  return shape;
+}
+
 at::Tensor flatten_batch(const at::Tensor& t, int64_t core) {
   std::vector<int64_t> shape{-1};
   for (int64_t d = t.dim() - core; d < t.dim(); ++d) shape.push_back(t.size(d));

@@ -5,8 +5,10 @@
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 
+#include <initializer_list>
 #include <optional>
 #include <string>
+#include <vector>
 
 namespace svdjac {
 
@@ -42,6 +44,10 @@ struct Coupling {
   at::Tensor Sinv;  // (b, K)
 };
 Coupling coupling(const at::Tensor& S, std::optional<double> tol);
+
+// The batch dims of `t` (all but its last `core`) followed by `dims`: the shape an output
+// with trailing dims `dims` takes for the batch of `t`.
+std::vector<int64_t> batch_shape(const at::Tensor& t, int64_t core, std::initializer_list<int64_t> dims);
 
 // Flattens all leading dims of `t` (which has `core` trailing dims) into one.
 at::Tensor flatten_batch(const at::Tensor& t, int64_t core);

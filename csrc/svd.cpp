@@ -196,13 +196,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> svd(const at::Tensor& A_in, bool 
                               : " (the matrix at batch index " + batch_index_string(not_converged.load(), batch) + ")",
                 "; the input may be badly scaled or contain extreme values");
   }
-  std::vector<int64_t> shape(batch.begin(), batch.end());
-  auto with = [&](std::initializer_list<int64_t> core) {
-    std::vector<int64_t> s = shape;
-    s.insert(s.end(), core);
-    return s;
-  };
-  return {U.view(with({M, ku})), S.view(with({K})), Vh.view(with({kv, N}))};
+  return {U.view(batch_shape(A, 2, {M, ku})), S.view(batch_shape(A, 2, {K})), Vh.view(batch_shape(A, 2, {kv, N}))};
 }
 
 std::tuple<int64_t, int64_t, int64_t> check_factors(const at::Tensor& U, const at::Tensor& S,
@@ -211,15 +205,9 @@ std::tuple<int64_t, int64_t, int64_t> check_factors(const at::Tensor& U, const a
   check_matrix(U, op, "U");
   check_matrix(Vh, op, "Vh");
   const int64_t M = U.size(-2), N = Vh.size(-1), K = std::min(M, N);
-  std::vector<int64_t> batch(U.sizes().begin(), U.sizes().end() - 2);
-  auto with = [&](std::initializer_list<int64_t> core) {
-    std::vector<int64_t> s = batch;
-    s.insert(s.end(), core);
-    return s;
-  };
-  check_like(U, U, op, "U", with({M, full_matrices ? M : K}));
-  check_like(S, U, op, "S", with({K}));
-  check_like(Vh, U, op, "Vh", with({full_matrices ? N : K, N}));
+  check_like(U, U, op, "U", batch_shape(U, 2, {M, full_matrices ? M : K}));
+  check_like(S, U, op, "S", batch_shape(U, 2, {K}));
+  check_like(Vh, U, op, "Vh", batch_shape(U, 2, {full_matrices ? N : K, N}));
   return {M, N, K};
 }
 

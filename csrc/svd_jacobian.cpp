@@ -401,8 +401,13 @@ SVDJAC_HOT_FMA void jacobian_pieces(const Kernel& kernel, const Matrix<scalar_t>
 // so that its owner (from the front) and helpers (from the back) never take the same k.
 class KRanges {
  public:
+  // Whether one matrix is split this way: enough k's per thread to balance by whole k's.
+  static bool serves(int64_t K, int64_t threads) { return threads > 1 && K >= 4 * threads; }
+  // The first k of range t.
+  static int64_t first(int64_t t, int64_t K, int64_t ranges) { return t * K / ranges; }
+
   KRanges(int64_t ranges, int64_t K) : n_(ranges), r_(new std::atomic<uint64_t>[ranges]) {
-    for (int64_t t = 0; t < n_; ++t) r_[t].store(pack(t * K / n_, (t + 1) * K / n_));
+    for (int64_t t = 0; t < n_; ++t) r_[t].store(pack(first(t, K, n_), first(t + 1, K, n_)));
   }
   bool take_front(int64_t t, int64_t& k) {
     uint64_t cur = r_[t].load();
@@ -444,10 +449,25 @@ class KRanges {
   std::unique_ptr<std::atomic<uint64_t>[]> r_;
 };
 
-// The kernel on flattened contiguous factors U (b, M, K), S (b, K), Vh (b, K, N) into
-// dU (b, M, K, M, N), dS (b, K, M, N), dVh (b, K, N, M, N).
+// The answer for b matrices, flat: dU (b, M, K, M, N), dS (b, K, M, N), dVh (b, K, N, M, N).
+struct Answer {
+  Tensor dU, dS, dVh;
+  Answer(int64_t b, int64_t M, int64_t N, int64_t K, const at::TensorOptions& options)
+      : dU(at::empty({b, M, K, M, N}, options)),
+        dS(at::empty({b, K, M, N}, options)),
+        dVh(at::empty({b, K, N, M, N}, options)) {}
+  // Viewed with the batch dims of `like` (whose last `core` dims are not batch).
+  std::tuple<Tensor, Tensor, Tensor> shaped(const Tensor& like, int64_t core) const {
+    const int64_t M = dU.size(1), K = dU.size(2), N = dU.size(4);
+    return {dU.view(batch_shape(like, core, {M, K, M, N})), dS.view(batch_shape(like, core, {K, M, N})),
+            dVh.view(batch_shape(like, core, {K, N, M, N}))};
+  }
+};
+
+// The kernel on flattened contiguous factors U (b, M, K), S (b, K), Vh (b, K, N) into `out`.
 void jacobian_into(const Tensor& U, const Tensor& S, const Tensor& Vh, std::optional<double> tol,
-                   Tensor& dU, Tensor& dS, Tensor& dVh) {
+                   const Answer& out) {
+  const Tensor &dU = out.dU, &dS = out.dS, &dVh = out.dVh;
   const int64_t b = U.size(0), M = U.size(1), K = U.size(2), N = Vh.size(2);
   if (b > 0 && K > 0) {
     AT_DISPATCH_FLOATING_TYPES(U.scalar_type(), "svd_jacobian", [&] {
@@ -470,7 +490,7 @@ void jacobian_into(const Tensor& U, const Tensor& S, const Tensor& Vh, std::opti
           const Matrix<scalar_t> x{u, sv, vh, du, ds, dvh};
           kernel.prepare(x, scratch.data());
           const int64_t threads = at::get_num_threads(), G = kernel.groups();
-          if (threads > 1 && K >= 4 * threads) {
+          if (KRanges::serves(K, threads)) {
             // Whole k's, balanced: thread t takes the k's of its contiguous range from the
             // front, then takes k's from the back of the fullest other range. Contiguous k's
             // write contiguous runs of dU and dVh (faster than dealing k's out one by one),
@@ -515,7 +535,8 @@ template <typename scalar_t>
 void pretouch(scalar_t* du, scalar_t* ds, scalar_t* dvh, int64_t M, int64_t N, int64_t K,
               int64_t t, int64_t threads, int64_t bytes) {
   const int64_t MN = M * N, per_k = MN * (M + N + 1) * int64_t(sizeof(scalar_t));
-  const int64_t k0 = t * K / threads, k1 = std::min((t + 1) * K / threads, k0 + bytes / per_k);
+  const int64_t k0 = KRanges::first(t, K, threads);
+  const int64_t k1 = std::min(KRanges::first(t + 1, K, threads), k0 + bytes / per_k);
   for (int64_t k = k0; k < k1; ++k) {
     for (int64_t a = 0; a < M; ++a) std::memset(du + (a * K + k) * MN, 0, MN * sizeof(scalar_t));
     std::memset(ds + k * MN, 0, MN * sizeof(scalar_t));
@@ -529,21 +550,12 @@ std::tuple<Tensor, Tensor, Tensor> svd_jacobian(const Tensor& U_in, const Tensor
                                                 const Tensor& Vh_in, std::optional<double> tol) {
   int64_t M, N, K;
   std::tie(M, N, K) = check_factors(U_in, S_in, Vh_in, false, "svd_jacobian");
-  std::vector<int64_t> batch(U_in.sizes().begin(), U_in.sizes().end() - 2);
-  auto with = [&](std::initializer_list<int64_t> core) {
-    std::vector<int64_t> s = batch;
-    s.insert(s.end(), core);
-    return s;
-  };
   const Tensor U = flatten_batch(U_in.detach(), 2).contiguous();
   const Tensor S = flatten_batch(S_in.detach(), 1).contiguous();
   const Tensor Vh = flatten_batch(Vh_in.detach(), 2).contiguous();
-  const int64_t b = U.size(0);
-  Tensor dU = at::empty({b, M, K, M, N}, U.options());
-  Tensor dS = at::empty({b, K, M, N}, U.options());
-  Tensor dVh = at::empty({b, K, N, M, N}, U.options());
-  jacobian_into(U, S, Vh, tol, dU, dS, dVh);
-  return {dU.view(with({M, K, M, N})), dS.view(with({K, M, N})), dVh.view(with({K, N, M, N}))};
+  const Answer out(U.size(0), M, N, K, U.options());
+  jacobian_into(U, S, Vh, tol, out);
+  return out.shaped(U_in, 2);
 }
 
 std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> svd_with_jacobian(const Tensor& A_in,
@@ -551,30 +563,22 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> svd_with_jacobian(con
   check_matrix(A_in, "svd_with_jacobian", "A");
   const Tensor A = A_in.detach();
   const int64_t M = A.size(-2), N = A.size(-1), K = std::min(M, N);
-  std::vector<int64_t> batch(A.sizes().begin(), A.sizes().end() - 2);
-  auto with = [&](std::initializer_list<int64_t> core) {
-    std::vector<int64_t> s = batch;
-    s.insert(s.end(), core);
-    return s;
-  };
-  const int64_t b = c10::multiply_integers(batch);
-  Tensor dU = at::empty({b, M, K, M, N}, A.options());
-  Tensor dS = at::empty({b, K, M, N}, A.options());
-  Tensor dVh = at::empty({b, K, N, M, N}, A.options());
+  const int64_t b = c10::multiply_integers(A.sizes().begin(), A.sizes().end() - 2);
+  const Answer out(b, M, N, K, A.options());
   Tensor U, S, Vh;
   const int64_t threads = at::get_num_threads();
-  if (b == 1 && threads > 1 && K >= 4 * threads && !at::in_parallel_region()) {
-    // One large matrix: LAPACK runs on one thread (it would not use more at these sizes) while
-    // the others write zeros over the first k's they will take, which then cost them no trip
-    // to memory (whole k's within 2 MB, the L2 cache of a core here).
+  if (b == 1 && KRanges::serves(K, threads) && !at::in_parallel_region()) {
+    // One matrix split by whole k's: LAPACK runs on one thread (inside the parallel region,
+    // serially) while the others write zeros over the first k's of their ranges, which then
+    // cost them no trip to memory (whole k's within 2 MB, the L2 cache of a core here).
     at::parallel_for(0, threads, 1, [&](int64_t t0, int64_t t1) {
       for (int64_t t = t0; t < t1; ++t) {
         if (t == 0) {
           std::tie(U, S, Vh) = svdjac::svd(A, false);
         } else {
           AT_DISPATCH_FLOATING_TYPES(A.scalar_type(), "svd_with_jacobian", [&] {
-            pretouch(dU.data_ptr<scalar_t>(), dS.data_ptr<scalar_t>(), dVh.data_ptr<scalar_t>(), M, N, K, t,
-                     threads, int64_t(1) << 21);
+            pretouch(out.dU.data_ptr<scalar_t>(), out.dS.data_ptr<scalar_t>(), out.dVh.data_ptr<scalar_t>(), M,
+                     N, K, t, threads, int64_t(1) << 21);
           });
         }
       }
@@ -582,8 +586,9 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> svd_with_jacobian(con
   } else {
     std::tie(U, S, Vh) = svdjac::svd(A, false);
   }
-  jacobian_into(flatten_batch(U, 2), flatten_batch(S, 1), flatten_batch(Vh, 2), tol, dU, dS, dVh);
-  return {U, S, Vh, dU.view(with({M, K, M, N})), dS.view(with({K, M, N})), dVh.view(with({K, N, M, N}))};
+  jacobian_into(flatten_batch(U, 2), flatten_batch(S, 1), flatten_batch(Vh, 2), tol, out);
+  const auto [dU, dS, dVh] = out.shaped(A, 2);
+  return {U, S, Vh, dU, dS, dVh};
 }
 
 }  // namespace svdjac
