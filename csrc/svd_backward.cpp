@@ -67,9 +67,7 @@ Tensor svd_backward(const std::optional<Tensor>& gU, const std::optional<Tensor>
   if (gU) check_like(*gU, U, "svd_backward", "gU", U.sizes());
   if (gS) check_like(*gS, U, "svd_backward", "gS", S.sizes());
   if (gVh) check_like(*gVh, U, "svd_backward", "gVh", Vh.sizes());
-  std::vector<int64_t> shape(U.sizes().begin(), U.sizes().end() - 2);
-  shape.push_back(M);
-  shape.push_back(N);
+  const std::vector<int64_t> shape = batch_shape(U, 2, {M, N});
 
   auto flat = [](const std::optional<Tensor>& t, int64_t core) -> std::optional<Tensor> {
     if (!t) return std::nullopt;

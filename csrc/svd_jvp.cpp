@@ -52,9 +52,7 @@ std::tuple<Tensor, Tensor, Tensor> svd_jvp(const Tensor& dA, const Tensor& U, co
                                            std::optional<double> tol) {
   int64_t M, N, K;
   std::tie(M, N, K) = check_factors(U, S, Vh, full_matrices, "svd_jvp");
-  std::vector<int64_t> shape(U.sizes().begin(), U.sizes().end() - 2);
-  shape.push_back(M);
-  shape.push_back(N);
+  const std::vector<int64_t> shape = batch_shape(U, 2, {M, N});
   check_like(dA, U, "svd_jvp", "dA", shape);
 
   const Tensor dAf = flatten_batch(dA.detach(), 2), Uf = flatten_batch(U.detach(), 2),
