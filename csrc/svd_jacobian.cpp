@@ -144,6 +144,23 @@ SVDJAC_INLINE void block(scalar_t* __restrict__ o, const scalar_t* __restrict__ 
   }
 }
 
+// Zeroed scratch of n elements starting on a 64-byte line (std::vector guarantees only 16
+// bytes: 64-byte vector loads of its rows would then straddle two lines).
+template <typename scalar_t>
+class AlignedBuffer {
+ public:
+  explicit AlignedBuffer(int64_t n) : v_(n + kPad) {
+    const auto p = reinterpret_cast<std::uintptr_t>(v_.data());
+    data_ = v_.data() + (-p & 63) / sizeof(scalar_t);
+  }
+  scalar_t* data() { return data_; }
+
+ private:
+  static constexpr int64_t kPad = 64 / sizeof(scalar_t);
+  std::vector<scalar_t> v_;
+  scalar_t* data_;
+};
+
 template <typename scalar_t>
 struct Matrix {
   // Inputs of one matrix (row-major): U (M, K), S (K), Vh (K, N).
@@ -162,15 +179,22 @@ class JacobianKernel {
  public:
   static constexpr int RB = MC && MC < 4 ? MC : 4;  // rows per group
 
+  // n rounded up to whole 64-byte lines of scalar_t.
+  static constexpr int64_t kLine = 64 / sizeof(scalar_t);
+  static constexpr int64_t line(int64_t n) { return (n + kLine - 1) / kLine * kLine; }
+
   JacobianKernel(int64_t M, int64_t N, int64_t K, std::optional<double> tol)
       : M_(MC ? MC : M), N_(NC ? NC : N), K_(MC && NC ? std::min(MC, NC) : K), tol_(tol) {}
 
   // Per-matrix scratch: Ut (K, M), V (N, K), E, F and the transposes of C+/2 and C-/2
   // (K, K), rho_u, rho_v (K).
-  int64_t scratch_size() const { return K_ * M_ + N_ * K_ + 4 * K_ * K_ + 2 * K_; }
+  // Each part starts on a 64-byte line (kLine elements), as do the buffers (AlignedBuffer).
+  int64_t scratch_size() const { return line(K_ * M_) + line(N_ * K_) + 4 * line(K_ * K_) + 2 * line(K_); }
   // Per-thread scratch (Work below): two coefficient panels (RB, K) and the tables of the
   // current k: X1 (M, M), Y1 (M, N) twice, Y2 (N, N).
-  int64_t piece_scratch_size() const { return 2 * RB * K_ + M_ * M_ + 2 * M_ * N_ + N_ * N_; }
+  int64_t piece_scratch_size() const {
+    return 2 * line(RB * K_) + line(M_ * M_) + 2 * line(M_ * N_) + line(N_ * N_);
+  }
   int64_t groups_u() const { return (M_ + RB - 1) / RB; }
   int64_t groups() const { return groups_u() + (N_ + RB - 1) / RB; }
   int64_t pieces() const { return K_ * groups(); }
@@ -244,13 +268,13 @@ class JacobianKernel {
   Layout layout(scalar_t* s) const {
     Layout p;
     p.Ut = s;
-    p.V = p.Ut + K_ * M_;
-    p.E = p.V + N_ * K_;
-    p.F = p.E + K_ * K_;
-    p.cp = p.F + K_ * K_;
-    p.cm = p.cp + K_ * K_;
-    p.rho_u = p.cm + K_ * K_;
-    p.rho_v = p.rho_u + K_;
+    p.V = p.Ut + line(K_ * M_);
+    p.E = p.V + line(N_ * K_);
+    p.F = p.E + line(K_ * K_);
+    p.cp = p.F + line(K_ * K_);
+    p.cm = p.cp + line(K_ * K_);
+    p.rho_u = p.cm + line(K_ * K_);
+    p.rho_v = p.rho_u + line(K_);
     return p;
   }
   // Per-thread scratch: coefficient panels cx, cy (RB, K); X1 (M, M); Y1 (M, N) twice (by the
@@ -262,10 +286,10 @@ class JacobianKernel {
     const int64_t M = MC ? MC : M_, N = NC ? NC : N_, K = MC && NC ? std::min(MC, NC) : K_;
     Work t;
     t.cx = w;
-    t.cy = t.cx + RB * K;
-    t.X1 = t.cy + RB * K;
-    t.Y1 = t.X1 + M * M + (k & 1) * M * N;
-    t.Y2 = t.X1 + M * M + 2 * M * N;
+    t.cy = t.cx + line(RB * K);
+    t.X1 = t.cy + line(RB * K);
+    t.Y1 = t.X1 + line(M * M) + (k & 1) * line(M * N);
+    t.Y2 = t.X1 + line(M * M) + 2 * line(M * N);
     return t;
   }
 
@@ -480,13 +504,13 @@ void jacobian_into(const Tensor& U, const Tensor& S, const Tensor& Vh, std::opti
         if (b > 1) {
           // Many matrices: one task per group of matrices, scratch allocated once per task.
           for_each_chunk(b, work, [&](int64_t begin, int64_t end) {
-            std::vector<scalar_t> scratch(kernel.scratch_size()), piece(kernel.piece_scratch_size());
+            AlignedBuffer<scalar_t> scratch(kernel.scratch_size()), piece(kernel.piece_scratch_size());
             jacobian_matrices<scalar_t>(kernel, u, sv, vh, du, ds, dvh, M, N, K, begin, end,
                                         scratch.data(), piece.data());
           });
         } else {
           // One (large) matrix: its pieces in parallel.
-          std::vector<scalar_t> scratch(kernel.scratch_size());
+          AlignedBuffer<scalar_t> scratch(kernel.scratch_size());
           const Matrix<scalar_t> x{u, sv, vh, du, ds, dvh};
           kernel.prepare(x, scratch.data());
           const int64_t threads = at::get_num_threads(), G = kernel.groups();
@@ -497,7 +521,7 @@ void jacobian_into(const Tensor& U, const Tensor& S, const Tensor& Vh, std::opti
             // and a core slowed by other load is helped out instead of waited for.
             KRanges ranges(threads, K);
             at::parallel_for(0, threads, 1, [&](int64_t t0, int64_t t1) {
-              std::vector<scalar_t> work(kernel.piece_scratch_size());
+              AlignedBuffer<scalar_t> work(kernel.piece_scratch_size());
               auto pieces_of = [&](int64_t k) {
                 jacobian_pieces<scalar_t>(kernel, x, scratch.data(), k * G, (k + 1) * G, work.data());
               };
@@ -511,7 +535,7 @@ void jacobian_into(const Tensor& U, const Tensor& S, const Tensor& Vh, std::opti
             // recomputes that k's earlier table rows).
             const int64_t grain = std::max<int64_t>(1, (int64_t(1) << 16) / kernel.piece_work());
             at::parallel_for(0, kernel.pieces(), grain, [&](int64_t q0, int64_t q1) {
-              std::vector<scalar_t> work(kernel.piece_scratch_size());
+              AlignedBuffer<scalar_t> work(kernel.piece_scratch_size());
               jacobian_pieces<scalar_t>(kernel, x, scratch.data(), q0, q1, work.data());
             });
           }
