@@ -5,6 +5,7 @@
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 
+#include <cstdint>
 #include <initializer_list>
 #include <optional>
 #include <string>
@@ -48,6 +49,25 @@ Coupling coupling(const at::Tensor& S, std::optional<double> tol);
 // The batch dims of `t` (all but its last `core`) followed by `dims`: the shape an output
 // with trailing dims `dims` takes for the batch of `t`.
 std::vector<int64_t> batch_shape(const at::Tensor& t, int64_t core, std::initializer_list<int64_t> dims);
+
+// Zeroed scratch of n elements that starts on a 64-byte line (std::vector guarantees only 16
+// bytes: 64-byte vector loads of rows would then straddle two lines; torch's own allocations
+// are 64-byte aligned).
+template <typename T>
+class AlignedBuffer {
+ public:
+  explicit AlignedBuffer(int64_t n) : v_(n + kPad) {
+    const auto p = reinterpret_cast<std::uintptr_t>(v_.data());
+    data_ = v_.data() + (-p & 63) / sizeof(T);
+  }
+  T* data() { return data_; }
+  T& operator[](size_t i) { return data_[i]; }
+
+ private:
+  static constexpr int64_t kPad = 64 / sizeof(T);
+  std::vector<T> v_;
+  T* data_;
+};
 
 // Flattens all leading dims of `t` (which has `core` trailing dims) into one.
 at::Tensor flatten_batch(const at::Tensor& t, int64_t core);

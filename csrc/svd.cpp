@@ -57,7 +57,8 @@ bool gesdd_chunk(const T* a, int64_t bs, int64_t rs, int64_t cs, int64_t begin, 
                  int M, int N, bool full_matrices, T* U, T* S, T* Vh, std::atomic<int64_t>& failed) {
   const int K = std::min(M, N), ku = full_matrices ? M : K, kv = full_matrices ? N : K;
   const char jobz = full_matrices ? 'A' : 'S';
-  std::vector<T> ac(static_cast<size_t>(M) * N), uc(static_cast<size_t>(M) * ku), vc(static_cast<size_t>(kv) * N);
+  // 64-byte aligned, as the tensors torch hands LAPACK are.
+  AlignedBuffer<T> ac(int64_t(M) * N), uc(int64_t(M) * ku), vc(int64_t(kv) * N);
   std::vector<int> iwork(8 * static_cast<size_t>(K));
   int info = 0, query = -1;
   T size = T(0);
@@ -67,7 +68,7 @@ bool gesdd_chunk(const T* a, int64_t bs, int64_t rs, int64_t cs, int64_t begin, 
   // margin covers that (double gets exactly the size torch would pass).
   const double need = std::is_same_v<T, float> ? double(size) * (1 + 1e-6) : double(size);
   const int lwork = std::max(1, static_cast<int>(std::ceil(need)));
-  std::vector<T> work(lwork);
+  AlignedBuffer<T> work(lwork);
   for (int64_t m = begin; m < end; ++m) {
     bool ok = true;
     for (int j = 0; j < N; ++j)

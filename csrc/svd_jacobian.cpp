@@ -144,23 +144,6 @@ SVDJAC_INLINE void block(scalar_t* __restrict__ o, const scalar_t* __restrict__ 
   }
 }
 
-// Zeroed scratch of n elements starting on a 64-byte line (std::vector guarantees only 16
-// bytes: 64-byte vector loads of its rows would then straddle two lines).
-template <typename scalar_t>
-class AlignedBuffer {
- public:
-  explicit AlignedBuffer(int64_t n) : v_(n + kPad) {
-    const auto p = reinterpret_cast<std::uintptr_t>(v_.data());
-    data_ = v_.data() + (-p & 63) / sizeof(scalar_t);
-  }
-  scalar_t* data() { return data_; }
-
- private:
-  static constexpr int64_t kPad = 64 / sizeof(scalar_t);
-  std::vector<scalar_t> v_;
-  scalar_t* data_;
-};
-
 template <typename scalar_t>
 struct Matrix {
   // Inputs of one matrix (row-major): U (M, K), S (K), Vh (K, N).
