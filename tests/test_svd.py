@@ -133,3 +133,76 @@ def test_other_devices_use_reference():
     assert U.device.type == "meta" and U.shape == (2, 5, 5) and S.shape == (2, 3) and Vh.shape == (2, 3, 3)
     (gA,) = torch.autograd.grad((U.sum() + S.sum() + Vh.sum()), A)
     assert gA.shape == A.shape and gA.device.type == "meta"
+
+
+class _Called(Exception):
+    pass
+
+
+class _Refusing:
+    """Stands in for SVDFunction: records that the autograd.Function path was taken."""
+
+    @staticmethod
+    def apply(*args):
+        raise _Called
+
+
+def _untracked_cases():
+    """(name, call) pairs: calls that may differentiate, transform or trace svd's result."""
+    import torch.autograd.forward_ad as fwAD
+    from torch.overrides import TorchFunctionMode
+
+    A = torch.randn(3, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+
+    def requires_grad():
+        torch_svdjac.svd(A.clone().requires_grad_())
+
+    def vmap():
+        torch.func.vmap(torch_svdjac.svd)(A.unsqueeze(0))
+
+    def func_grad():
+        torch.func.grad(lambda x: torch_svdjac.svd(x).S.sum())(A)
+
+    def jvp():
+        torch.func.jvp(torch_svdjac.svd, (A,), (A,))
+
+    def forward_ad():
+        with fwAD.dual_level():
+            torch_svdjac.svd(fwAD.make_dual(A, A))
+
+    class Passthrough(TorchFunctionMode):
+        def __torch_function__(self, func, types, args=(), kwargs=None):
+            return func(*args, **(kwargs or {}))
+
+    def function_mode():
+        with Passthrough():
+            torch_svdjac.svd(A)
+
+    def parameter():
+        torch_svdjac.svd(torch.nn.Parameter(A.clone()))
+
+    return [(f.__name__, f) for f in (requires_grad, vmap, func_grad, jvp, forward_ad, function_mode, parameter)]
+
+
+def test_untracked_call_skips_the_autograd_function(gen, monkeypatch):
+    """A plain CPU call that nothing differentiates returns the kernel's factors without the
+    autograd.Function (about 15 us of Python); grad mode off counts as plain."""
+    A = torch.randn(4, 6, 5, generator=gen, dtype=torch.float64)
+    expected = torch.ops.svdjac.svd(A, True)
+    monkeypatch.setattr(torch_svdjac.linalg, "SVDFunction", _Refusing)
+    for result in (torch_svdjac.svd(A, full_matrices=True), torch_svdjac.svd(A.clone().requires_grad_().detach(), True)):
+        assert isinstance(result, torch_svdjac.SVDResult)
+        for got, want in zip(result, expected):
+            assert torch.equal(got, want)
+    with torch.no_grad():
+        torch_svdjac.svd(A.clone().requires_grad_())
+
+
+@pytest.mark.parametrize("name", [name for name, _ in _untracked_cases()])
+def test_tracked_calls_keep_the_autograd_function(monkeypatch, name):
+    """Anything that may differentiate, transform or trace the result takes the
+    autograd.Function (which raises here, standing in for it)."""
+    call = dict(_untracked_cases())[name]
+    monkeypatch.setattr(torch_svdjac.linalg, "SVDFunction", _Refusing)
+    with pytest.raises(_Called):
+        call()

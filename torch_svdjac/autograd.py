@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Optional
 
 import torch
+import torch.autograd.forward_ad as forward_ad
 from torch import Tensor
 from torch._C._functorch import TransformType
 from torch._functorch.pyfunctorch import retrieve_all_functorch_interpreters
@@ -29,6 +30,22 @@ def _transforms_allow_kernels() -> bool:
         if key == TransformType.Grad or (key == TransformType.Jvp and i != len(interpreters) - 1):
             return False
     return True
+
+
+def _untracked(A: Tensor) -> bool:
+    """Whether nothing can differentiate, transform or trace ``svd(A)``: a plain CPU tensor
+    that needs no grad, outside torch.func transforms, forward-mode AD levels, torch function
+    modes and torch.compile. The kernel's forward alone then gives the whole result, and the
+    autograd.Function around it (about 15 µs of Python per call) is skipped."""
+    return (
+        type(A) is Tensor
+        and A.device.type == "cpu"
+        and not (A.requires_grad and torch.is_grad_enabled())
+        and getattr(forward_ad, "_current_level", 0) < 0
+        and not torch._C._is_torch_function_mode_enabled()
+        and not retrieve_all_functorch_interpreters()
+        and not torch.compiler.is_compiling()
+    )
 
 
 def _refuse_forward_over_forward() -> None:

@@ -9,7 +9,8 @@ from typing import NamedTuple, Optional
 import torch
 from torch import Tensor
 
-from .autograd import SVDFunction, SVDFunctionCompiled
+from . import _ops
+from .autograd import SVDFunction, SVDFunctionCompiled, _untracked
 
 __all__ = ["SVDResult", "svd", "svdvals"]
 
@@ -109,6 +110,8 @@ def svd(A: Tensor, full_matrices: bool = False, *, degenerate_tol: Optional[floa
     """
     _check_matrix(A, "A", "svd")
     tol = _check_tol(degenerate_tol, "svd")
+    if _untracked(A):
+        return SVDResult(*_ops.svd(A, bool(full_matrices)))
     fn = SVDFunctionCompiled if torch.compiler.is_compiling() else SVDFunction
     U, S, Vh = fn.apply(A, bool(full_matrices), tol)
     return SVDResult(U, S, Vh)
