@@ -81,6 +81,17 @@ def test_jacrev_no_grad_context_uses_kernels(A):
         torch.testing.assert_close(a, b, atol=1e-10, rtol=0)
 
 
+def test_compile_fullgraph_without_grad(A):
+    """An input that needs no grad compiles too: the eager fast paths' checks, which Dynamo
+    cannot trace, are skipped while compiling."""
+    torch._dynamo.reset()
+
+    def f(A):
+        return torch_svdjac.svd(A).S.sum()
+
+    torch.testing.assert_close(torch.compile(f, backend="aot_eager", fullgraph=True)(A), f(A))
+
+
 @pytest.mark.parametrize("backend", ["aot_eager", "inductor"])
 def test_compile_fullgraph(A, backend):
     """Forward and backward through svd compile without graph breaks and match eager."""

@@ -140,22 +140,20 @@ class _Called(Exception):
 
 
 class _Refusing:
-    """Stands in for SVDFunction: records that the autograd.Function path was taken."""
+    """Stands in for an autograd.Function: records that its path was taken."""
 
     @staticmethod
     def apply(*args):
         raise _Called
 
 
-def _untracked_cases():
-    """(name, call) pairs: calls that may differentiate, transform or trace svd's result."""
+def _transformed_cases():
+    """(name, call) pairs: calls that a torch.func transform, forward-mode AD or a torch
+    function mode may see, or a tensor subclass: they need the setup_context Function."""
     import torch.autograd.forward_ad as fwAD
     from torch.overrides import TorchFunctionMode
 
     A = torch.randn(3, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
-
-    def requires_grad():
-        torch_svdjac.svd(A.clone().requires_grad_())
 
     def vmap():
         torch.func.vmap(torch_svdjac.svd)(A.unsqueeze(0))
@@ -178,18 +176,26 @@ def _untracked_cases():
         with Passthrough():
             torch_svdjac.svd(A)
 
-    def parameter():
-        torch_svdjac.svd(torch.nn.Parameter(A.clone()))
+    class Subclass(torch.Tensor):
+        pass
 
-    return [(f.__name__, f) for f in (requires_grad, vmap, func_grad, jvp, forward_ad, function_mode, parameter)]
+    def subclass():
+        torch_svdjac.svd(A.as_subclass(Subclass))
+
+    return [(f.__name__, f) for f in (vmap, func_grad, jvp, forward_ad, function_mode, subclass)]
+
+
+def _refuse(monkeypatch, *names):
+    for name in names:
+        monkeypatch.setattr(torch_svdjac.linalg, name, _Refusing)
 
 
 def test_untracked_call_skips_the_autograd_function(gen, monkeypatch):
-    """A plain CPU call that nothing differentiates returns the kernel's factors without the
+    """A plain CPU call that nothing differentiates returns the kernel's factors without an
     autograd.Function (about 15 us of Python); grad mode off counts as plain."""
     A = torch.randn(4, 6, 5, generator=gen, dtype=torch.float64)
     expected = torch.ops.svdjac.svd(A, True)
-    monkeypatch.setattr(torch_svdjac.linalg, "SVDFunction", _Refusing)
+    _refuse(monkeypatch, "SVDFunction", "SVDFunctionEager")
     for result in (torch_svdjac.svd(A, full_matrices=True), torch_svdjac.svd(A.clone().requires_grad_().detach(), True)):
         assert isinstance(result, torch_svdjac.SVDResult)
         for got, want in zip(result, expected):
@@ -198,11 +204,42 @@ def test_untracked_call_skips_the_autograd_function(gen, monkeypatch):
         torch_svdjac.svd(A.clone().requires_grad_())
 
 
-@pytest.mark.parametrize("name", [name for name, _ in _untracked_cases()])
-def test_tracked_calls_keep_the_autograd_function(monkeypatch, name):
-    """Anything that may differentiate, transform or trace the result takes the
-    autograd.Function (which raises here, standing in for it)."""
-    call = dict(_untracked_cases())[name]
-    monkeypatch.setattr(torch_svdjac.linalg, "SVDFunction", _Refusing)
+@pytest.mark.parametrize("leaf", ["tensor", "parameter"])
+def test_plain_autograd_takes_the_eager_function(gen, monkeypatch, leaf):
+    """Plain eager reverse mode (a tensor or an nn.Parameter that requires grad) takes
+    SVDFunctionEager, never the setup_context Function ..."""
+    A = torch.randn(5, 4, generator=gen, dtype=torch.float64)
+    x = torch.nn.Parameter(A.clone()) if leaf == "parameter" else A.clone().requires_grad_()
+    _refuse(monkeypatch, "SVDFunction")
+    U, S, Vh = torch_svdjac.svd(x)
+    assert U.grad_fn is not None and "SVDFunctionEager" in type(U.grad_fn).__name__
+    _refuse(monkeypatch, "SVDFunctionEager")
+    with pytest.raises(_Called):
+        torch_svdjac.svd(x)
+
+
+def test_eager_function_gives_the_same_derivatives(gen):
+    """... and its first and second derivatives are SVDFunction's, bit for bit."""
+    from torch_svdjac.autograd import SVDFunction, SVDFunctionEager
+
+    A = torch.randn(2, 5, 4, generator=gen, dtype=torch.float64)
+    cot = [torch.randn(s, generator=gen, dtype=torch.float64) for s in ((2, 5, 5), (2, 4), (2, 4, 4))]
+    results = []
+    for fn in (SVDFunction, SVDFunctionEager):
+        x = A.clone().requires_grad_()
+        out = fn.apply(x, True, None)
+        (g,) = torch.autograd.grad(out, x, cot, create_graph=True)
+        (gg,) = torch.autograd.grad((g * g).sum(), x)
+        results.append((*out, g, gg))
+    for a, b in zip(*results):
+        assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("name", [name for name, _ in _transformed_cases()])
+def test_transformed_calls_keep_the_autograd_function(monkeypatch, name):
+    """Anything a torch.func transform, forward-mode AD, a function mode or a subclass may see
+    takes the setup_context Function (which raises here, standing in for it)."""
+    call = dict(_transformed_cases())[name]
+    _refuse(monkeypatch, "SVDFunction")
     with pytest.raises(_Called):
         call()

@@ -32,19 +32,17 @@ def _transforms_allow_kernels() -> bool:
     return True
 
 
-def _untracked(A: Tensor) -> bool:
-    """Whether nothing can differentiate, transform or trace ``svd(A)``: a plain CPU tensor
-    that needs no grad, outside torch.func transforms, forward-mode AD levels, torch function
-    modes and torch.compile. The kernel's forward alone then gives the whole result, and the
-    autograd.Function around it (about 15 µs of Python per call) is skipped."""
+def _plain_eager(A: Tensor) -> bool:
+    """Whether ``svd(A)`` runs in plain eager autograd: a tensor or parameter (no other
+    subclass), outside torch.func transforms, forward-mode AD levels, torch function modes and
+    torch.compile. Only reverse mode can then differentiate the result, which
+    :class:`SVDFunctionEager` serves."""
     return (
-        type(A) is Tensor
-        and A.device.type == "cpu"
-        and not (A.requires_grad and torch.is_grad_enabled())
+        not torch.compiler.is_compiling()  # first: Dynamo cannot trace the checks below
+        and type(A) in (Tensor, torch.nn.Parameter)
         and getattr(forward_ad, "_current_level", 0) < 0
         and not torch._C._is_torch_function_mode_enabled()
         and not retrieve_all_functorch_interpreters()
-        and not torch.compiler.is_compiling()
     )
 
 
@@ -131,6 +129,27 @@ class SVDFunction(torch.autograd.Function):
         # The kernels batch over every leading dim: vmap is one call with one more.
         A = A.movedim(in_dims[0], 0)
         return SVDFunction.apply(A, full_matrices, tol), (0, 0, 0)
+
+
+class SVDFunctionEager(torch.autograd.Function):
+    """Reverse-mode-only twin of :class:`SVDFunction` in the older ``forward(ctx, ...)`` style,
+    for plain eager autograd (:func:`_plain_eager`). That style costs about 9 µs per call where
+    ``setup_context``, which torch.func transforms require, costs about 20 µs (measured with
+    torch 2.15 on a 3×3 matrix); the derivatives are the same functions.
+    """
+
+    @staticmethod
+    def forward(ctx, A: Tensor, full_matrices: bool, tol: Optional[float]):
+        U, S, Vh = _forward(A, full_matrices)
+        ctx.full_matrices, ctx.tol = full_matrices, tol
+        ctx.set_materialize_grads(False)
+        ctx.save_for_backward(U, S, Vh)
+        return U, S, Vh
+
+    @staticmethod
+    def backward(ctx, gU, gS, gVh):
+        U, S, Vh = ctx.saved_tensors
+        return _backward(gU, gS, gVh, U, S, Vh, ctx.full_matrices, ctx.tol), None, None
 
 
 class SVDFunctionCompiled(torch.autograd.Function):
