@@ -1,5 +1,7 @@
 #include "common.h"
 
+#include "small.h"
+
 #include <limits>
 #include <sstream>
 
@@ -55,30 +57,22 @@ at::Tensor flatten_batch(const at::Tensor& t, int64_t core) {
   return t.reshape(shape);
 }
 
-Coupling coupling(const at::Tensor& S, std::optional<double> tol) {
-  const int64_t K = S.size(-1);
-  at::Tensor tau;
-  if (tol.has_value()) {
-    tau = at::full({S.size(0), 1, 1}, *tol, S.options());
-  } else {
-    const double eps = S.scalar_type() == at::kFloat
-                           ? std::numeric_limits<float>::epsilon()
-                           : std::numeric_limits<double>::epsilon();
-    // D8: relative to s_max = s_0 (descending order).
-    at::Tensor smax = K > 0 ? S.narrow(-1, 0, 1) : at::zeros({S.size(0), 1}, S.options());
-    tau = (smax * (8.0 * K * eps)).unsqueeze(-1);
-  }
-  const at::Tensor sk = S.unsqueeze(-1);  // s_k along rows
-  const at::Tensor sl = S.unsqueeze(-2);  // s_l along columns
-  const at::Tensor diff = sl - sk;
-  const at::Tensor sum = sl + sk;
-  const at::Tensor offdiag =
-      at::eye(K, S.options().dtype(at::kBool)).logical_not().unsqueeze(0);
-  const at::Tensor zero = at::zeros({}, S.options());
-  Coupling c;
-  c.E = at::where(diff.abs().gt(tau).logical_and(offdiag), diff.reciprocal(), zero);
-  c.F = at::where(sum.gt(tau).logical_and(offdiag), sum.reciprocal(), zero);
-  c.Sinv = at::where(S.gt(tau.squeeze(-1)), S.reciprocal(), zero);
+Coupling coupling(const at::Tensor& S_in, std::optional<double> tol) {
+  // One loop per matrix (scalar_coupling, which the fused kernels use too) rather than a
+  // chain of ~20 ATen ops, whose dispatch dominated the backward of a single 32x32 matrix.
+  const at::Tensor S = S_in.contiguous();
+  const int64_t b = S.size(0), K = S.size(-1);
+  Coupling c{at::empty({b, K, K}, S.options()), at::empty({b, K, K}, S.options()), at::empty({b, K}, S.options())};
+  const double tol_value = tol.value_or(0.0);
+  const double* tol_ptr = tol ? &tol_value : nullptr;
+  AT_DISPATCH_FLOATING_TYPES(S.scalar_type(), "coupling", [&] {
+    const scalar_t* s = S.const_data_ptr<scalar_t>();
+    scalar_t *e = c.E.data_ptr<scalar_t>(), *f = c.F.data_ptr<scalar_t>(), *sinv = c.Sinv.data_ptr<scalar_t>();
+    for_each_chunk(b, 4 * K * K, [&](int64_t begin, int64_t end) {
+      for (int64_t m = begin; m < end; ++m)
+        scalar_coupling(s + m * K, static_cast<int>(K), tol_ptr, e + m * K * K, f + m * K * K, sinv + m * K);
+    });
+  });
   return c;
 }
 
