@@ -158,3 +158,30 @@ def test_double_backward_matches_torch(gen):
         return hv
 
     torch.testing.assert_close(hvp(torch_svdjac.svd), hvp(lambda A: torch_svd(A)))
+
+
+@pytest.mark.parametrize("how", ["jacobian", "jacobian_vectorized", "hessian", "hessian_vectorized", "checkpoint"])
+def test_plain_autograd_tools_match_torch(gen, how):
+    """torch.autograd.functional and non-reentrant checkpointing differentiate the eager
+    Function in their own ways (its backward run under vmap, with create_graph, or recomputed):
+    the results equal torch's on a generic input."""
+    from torch.autograd.functional import hessian, jacobian
+    from torch.utils.checkpoint import checkpoint
+
+    A = torch.randn(4, 3, generator=gen, dtype=torch.float64)
+
+    def make(svd):
+        return lambda x: (svd(x).U.abs().sum(0), svd(x).S.pow(3).sum())
+
+    ours, theirs = make(torch_svdjac.svd), make(torch_svd)
+
+    def run(f):
+        if how.startswith("jacobian"):
+            return jacobian(lambda x: f(x)[0], A, vectorize=how.endswith("vectorized"))
+        if how.startswith("hessian"):
+            return hessian(lambda x: f(x)[1], A, vectorize=how.endswith("vectorized"))
+        x = A.clone().requires_grad_()
+        checkpoint(lambda x: f(x)[1], x, use_reentrant=False).backward()
+        return x.grad
+
+    torch.testing.assert_close(run(ours), run(theirs), atol=1e-12, rtol=1e-10)
