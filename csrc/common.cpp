@@ -2,7 +2,6 @@
 
 #include "small.h"
 
-#include <limits>
 #include <sstream>
 
 namespace svdjac {

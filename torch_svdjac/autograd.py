@@ -1,4 +1,7 @@
 """The SVD as a ``torch.autograd.Function``: forward, setup_context, backward, jvp, vmap.
+Two twins with the same derivatives serve where that Function would be slower or refused:
+``SVDFunctionEager`` (plain eager reverse mode, cheaper per call) and
+``SVDFunctionCompiled`` (torch.compile, which refuses a custom jvp).
 
 CPU tensors run the C++ kernels of ``_ops``; other devices, and any call whose result
 must itself be differentiated (double backward, ``torch.func`` transforms stacked on
