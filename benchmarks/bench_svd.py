@@ -5,10 +5,10 @@
     python benchmarks/bench_svd.py --full          # adds B = 10^6 for the small sizes
 
 Both run in the same process on the same inputs; times are medians, printed as ns per
-matrix, and "x" is torch / torch_svdjac (> 1: torch_svdjac is faster). "single" rows time one
-unbatched matrix per call. forward+backward
-pulls random cotangents of (U, S, Vh) back with torch.autograd.grad (inputs have distinct
-singular values, where torch's backward is defined); forward+jvp uses torch.func.jvp.
+matrix, and "x" is torch / torch_svdjac (> 1: torch_svdjac is faster); "single" rows time
+one unbatched matrix per call. forward+backward pulls random cotangents of (U, S, Vh) back
+with torch.autograd.grad (inputs have distinct singular values, where torch's backward is
+defined); forward+jvp uses torch.func.jvp.
 """
 import argparse
 

@@ -53,18 +53,19 @@ std::vector<int64_t> batch_shape(const at::Tensor& t, int64_t core, std::initial
 // Zeroed scratch of n elements that starts on a 64-byte line (std::vector guarantees only 16
 // bytes: 64-byte vector loads of rows would then straddle two lines; torch's own allocations
 // are 64-byte aligned).
+constexpr int64_t kLineBytes = 64;
 template <typename T>
 class AlignedBuffer {
  public:
   explicit AlignedBuffer(int64_t n) : v_(n + kPad) {
     const auto p = reinterpret_cast<std::uintptr_t>(v_.data());
-    data_ = v_.data() + (-p & 63) / sizeof(T);
+    data_ = v_.data() + (-p & (kLineBytes - 1)) / sizeof(T);
   }
   T* data() { return data_; }
   T& operator[](size_t i) { return data_[i]; }
 
  private:
-  static constexpr int64_t kPad = 64 / sizeof(T);
+  static constexpr int64_t kPad = kLineBytes / sizeof(T);
   std::vector<T> v_;
   T* data_;
 };

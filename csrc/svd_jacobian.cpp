@@ -163,7 +163,7 @@ class JacobianKernel {
   static constexpr int RB = MC && MC < 4 ? MC : 4;  // rows per group
 
   // n rounded up to whole 64-byte lines of scalar_t.
-  static constexpr int64_t kLine = 64 / sizeof(scalar_t);
+  static constexpr int64_t kLine = kLineBytes / sizeof(scalar_t);
   static constexpr int64_t line(int64_t n) { return (n + kLine - 1) / kLine * kLine; }
 
   JacobianKernel(int64_t M, int64_t N, int64_t K, std::optional<double> tol)

@@ -192,7 +192,7 @@ def _refuse(monkeypatch, *names):
 
 def test_untracked_call_skips_the_autograd_function(gen, monkeypatch):
     """A plain CPU call that nothing differentiates returns the kernel's factors without an
-    autograd.Function (about 15 us of Python); grad mode off counts as plain."""
+    autograd.Function (about 18 us of Python on a 3x3); grad mode off counts as plain."""
     A = torch.randn(4, 6, 5, generator=gen, dtype=torch.float64)
     expected = torch.ops.svdjac.svd(A, True)
     _refuse(monkeypatch, "SVDFunction", "SVDFunctionEager")

@@ -9,8 +9,7 @@ from typing import NamedTuple, Optional
 import torch
 from torch import Tensor
 
-from . import _ops
-from .autograd import SVDFunction, SVDFunctionCompiled, SVDFunctionEager, _plain_eager
+from .autograd import SVDFunction, SVDFunctionCompiled, SVDFunctionEager, _forward, _plain_eager
 
 __all__ = ["SVDResult", "svd", "svdvals"]
 
@@ -111,8 +110,8 @@ def svd(A: Tensor, full_matrices: bool = False, *, degenerate_tol: Optional[floa
     _check_matrix(A, "A", "svd")
     tol = _check_tol(degenerate_tol, "svd")
     if _plain_eager(A):
-        if A.device.type == "cpu" and not (A.requires_grad and torch.is_grad_enabled()):
-            return SVDResult(*_ops.svd(A, bool(full_matrices)))  # nothing will differentiate it
+        if not (A.requires_grad and torch.is_grad_enabled()):
+            return SVDResult(*_forward(A, bool(full_matrices)))  # nothing will differentiate it
         return SVDResult(*SVDFunctionEager.apply(A, bool(full_matrices), tol))
     fn = SVDFunctionCompiled if torch.compiler.is_compiling() else SVDFunction
     U, S, Vh = fn.apply(A, bool(full_matrices), tol)
