@@ -1,4 +1,5 @@
 """svd_jacobian (DESIGN.md D7) and finite_difference_jacobian (D9)."""
+import fractions
 import math
 import os
 import subprocess
@@ -10,6 +11,8 @@ import torch
 
 import torch_svdjac
 from torch_svdjac import reference
+from torch_svdjac.autograd import _use_kernels, _use_kernels_for
+from torch_svdjac.jacobian import jacobian_nbytes
 from helpers import W, det_fixed, essential, torch_svd, with_spectrum
 
 SHAPES = [(3, 3), (5, 3), (3, 5), (6, 6), (4, 7)]
@@ -292,6 +295,19 @@ class TestInputs:
         with pytest.raises(ValueError, match="step"):
             torch_svdjac.finite_difference_jacobian(torch.eye(3), step=-1.0)
 
+    @pytest.mark.parametrize("max_bytes", [True, -1, math.nan, "1e9", None])
+    def test_max_bytes_must_be_a_non_negative_number(self, max_bytes):
+        with pytest.raises(TypeError, match="argument 'max_bytes' must be a non-negative number"):
+            torch_svdjac.svd_jacobian(torch.eye(3), max_bytes=max_bytes)
+
+    def test_max_bytes_accepts_any_real(self):
+        A = torch.eye(3, dtype=torch.float64)
+        need = jacobian_nbytes(A.shape, A.dtype)
+        for ok in (need, float(need), fractions.Fraction(need)):
+            assert torch.equal(torch_svdjac.svd_jacobian(A, max_bytes=ok).dS, torch_svdjac.svd_jacobian(A).dS)
+        with pytest.raises(ValueError, match="max_bytes"):
+            torch_svdjac.svd_jacobian(A, max_bytes=need - 0.5)
+
     def test_empty(self):
         J = torch_svdjac.svd_jacobian(torch.zeros(0, 3, 2, dtype=torch.float64))
         assert J.dU.shape == (0, 3, 2, 3, 2) and J.dS.shape == (0, 2, 3, 2) and J.dVh.shape == (0, 2, 2, 3, 2)
@@ -301,3 +317,39 @@ class TestInputs:
     def test_differentiable_when_input_requires_grad(self, gen):
         A = torch.randn(3, 3, generator=gen, dtype=torch.float64, requires_grad=True)
         assert torch.autograd.gradcheck(lambda A: torch_svdjac.svd_jacobian(A).dS, (A,))
+
+
+# ------------------------------------------------------------------ which path serves a call
+def _routing_cases():
+    """(name, call, expected): call(probe) runs probe(x) on what svd_jacobian would see;
+    expected: whether the C++ kernels may serve it (nothing differentiates the result)."""
+    A = torch.randn(3, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
+
+    class Subclass(torch.Tensor):
+        pass
+
+    def no_grad(probe):
+        with torch.no_grad():
+            probe(A.clone().requires_grad_())
+
+    return [
+        ("plain", lambda probe: probe(A), True),
+        ("requires_grad", lambda probe: probe(A.clone().requires_grad_()), False),
+        ("requires_grad_under_no_grad", no_grad, True),
+        ("parameter", lambda probe: probe(torch.nn.Parameter(A.clone())), False),
+        ("subclass", lambda probe: probe(A.as_subclass(Subclass)), True),
+        ("meta", lambda probe: probe(torch.empty(3, 3, device="meta", dtype=torch.float64)), False),
+        ("vmap", lambda probe: torch.func.vmap(lambda x: probe(x) or x)(A.unsqueeze(0)), True),
+        ("func_grad", lambda probe: torch.func.grad(lambda x: (probe(x) or x).sum())(A), False),
+        ("jvp", lambda probe: torch.func.jvp(lambda x: probe(x) or x, (A,), (A,)), True),
+        ("jvp_of_vmap", lambda probe: torch.func.jvp(torch.func.vmap(lambda x: probe(x) or x), (A[None],), (A[None],)), False),
+    ]
+
+
+@pytest.mark.parametrize("name, call, expected", _routing_cases(), ids=[c[0] for c in _routing_cases()])
+def test_cheap_routing_agrees_with_use_kernels(name, call, expected):
+    """svd_jacobian's cheap check (_use_kernels_for) decides as _use_kernels does, inside
+    transforms, autograd and for subclasses and other devices alike."""
+    seen = []
+    call(lambda x: seen.append((_use_kernels_for(x), _use_kernels(x))))
+    assert seen == [(expected, expected)]

@@ -14,7 +14,7 @@ from typing import Optional
 import torch
 import torch.autograd.forward_ad as forward_ad
 from torch import Tensor
-from torch._C._functorch import TransformType
+from torch._C._functorch import TransformType, get_interpreter_stack
 from torch._functorch.pyfunctorch import retrieve_all_functorch_interpreters
 
 from . import _ops, reference
@@ -27,6 +27,8 @@ def _transforms_allow_kernels() -> bool:
     rules and the innermost jvp level consumes the jvp rule's result as a tangent; any
     grad level, or a jvp level outside another transform, would differentiate it again.
     """
+    if not torch.compiler.is_compiling() and get_interpreter_stack() is None:
+        return True  # no transform (the common case, without building the interpreter list)
     interpreters = retrieve_all_functorch_interpreters()  # outermost first
     for i, interpreter in enumerate(interpreters):
         key = interpreter.key()
@@ -45,7 +47,7 @@ def _plain_eager(A: Tensor) -> bool:
         and type(A) in (Tensor, torch.nn.Parameter)
         and getattr(forward_ad, "_current_level", 0) < 0
         and not torch._C._is_torch_function_mode_enabled()
-        and not retrieve_all_functorch_interpreters()
+        and get_interpreter_stack() is None
     )
 
 
@@ -70,6 +72,22 @@ def _use_kernels(*tensors: Optional[Tensor]) -> bool:
     if any(t.device.type != "cpu" for t in ts) or not _transforms_allow_kernels():
         return False
     return not (torch.is_grad_enabled() and any(t.requires_grad for t in ts))
+
+
+def _use_kernels_for(A: Tensor) -> bool:
+    """``_use_kernels(A)`` for one tensor, answered with a few attribute reads in the common
+    case: a plain CPU tensor, outside torch.compile and torch.func, that autograd will not
+    differentiate. The public functions call it first thing after a call that may have
+    written megabytes, when every Python step runs with cold caches."""
+    if (
+        type(A) is Tensor
+        and not torch.compiler.is_compiling()  # first: Dynamo cannot trace the stack below
+        and get_interpreter_stack() is None
+        and A.device.type == "cpu"
+        and not (A.requires_grad and torch.is_grad_enabled())
+    ):
+        return True
+    return _use_kernels(A)
 
 
 def _forward(A: Tensor, full_matrices: bool):

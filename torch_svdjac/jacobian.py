@@ -10,7 +10,7 @@ from torch import Tensor
 
 from . import _ops, reference
 from ._align import align_svd
-from .autograd import _use_kernels
+from .autograd import _use_kernels_for
 from .linalg import _as_op, _check_matrix, _check_tol, svd
 
 __all__ = ["DEFAULT_MAX_BYTES", "SVDJacobian", "finite_difference_jacobian", "svd_jacobian"]
@@ -83,7 +83,9 @@ def svd_jacobian(
     """
     _check_matrix(A, "A", "svd_jacobian")
     tol = _check_tol(degenerate_tol, "svd_jacobian")
-    if isinstance(max_bytes, bool) or not isinstance(max_bytes, numbers.Real) or not max_bytes >= 0:
+    if type(max_bytes) is not int and (isinstance(max_bytes, bool) or not isinstance(max_bytes, numbers.Real)):
+        raise TypeError(f"svd_jacobian(): argument 'max_bytes' must be a non-negative number, got {max_bytes!r}")
+    if not max_bytes >= 0:
         raise TypeError(f"svd_jacobian(): argument 'max_bytes' must be a non-negative number, got {max_bytes!r}")
     nbytes = jacobian_nbytes(A.shape, A.dtype)
     if nbytes > max_bytes:
@@ -97,13 +99,11 @@ def svd_jacobian(
             "vector-Jacobian / Jacobian-vector products through torch_svdjac.svd (O(N³) each)."
         )
     with _as_op("svd_jacobian"):
-        if _use_kernels(A):
+        if _use_kernels_for(A):
             # Nothing will differentiate the result: skip the autograd.Function around the SVD.
-            U, S, Vh, dU, dS, dVh = _ops.svd_with_jacobian(A, tol)
-        else:
-            U, S, Vh = svd(A, degenerate_tol=tol)
-            dU, dS, dVh = reference.svd_jacobian(U, S, Vh, tol)
-    return SVDJacobian(U, S, Vh, dU, dS, dVh)
+            return SVDJacobian._make(_ops.svd_with_jacobian(A, tol))
+        U, S, Vh = svd(A, degenerate_tol=tol)
+        return SVDJacobian(U, S, Vh, *reference.svd_jacobian(U, S, Vh, tol))
 
 
 def finite_difference_jacobian(A: Tensor, *, step: Optional[float] = None) -> SVDJacobian:

@@ -1,7 +1,6 @@
 """Public linear-algebra entry points: argument validation and dispatch."""
 from __future__ import annotations
 
-import contextlib
 import math
 import numbers
 from typing import NamedTuple, Optional
@@ -22,6 +21,9 @@ class SVDResult(NamedTuple):
     Vh: Tensor
 
 
+_REAL_DTYPES = (torch.float32, torch.float64)
+
+
 def _check_matrix(A, name: str, op: str) -> None:
     if not isinstance(A, Tensor):
         raise TypeError(f"{op}(): argument '{name}' must be a torch.Tensor, got {type(A).__name__}")
@@ -29,7 +31,7 @@ def _check_matrix(A, name: str, op: str) -> None:
         raise NotImplementedError(
             f"{op}(): argument '{name}' has complex dtype {A.dtype}; complex inputs are not supported yet"
         )
-    if A.dtype not in (torch.float32, torch.float64):
+    if A.dtype not in _REAL_DTYPES:
         raise TypeError(f"{op}(): argument '{name}' must be float32 or float64, got {A.dtype}")
     if A.dim() < 2:
         raise ValueError(
@@ -50,16 +52,25 @@ def _check_tol(degenerate_tol, op: str) -> Optional[float]:
     return tol
 
 
-@contextlib.contextmanager
-def _as_op(op: str):
-    """Errors raised by the shared svd() path name the function the user called."""
-    try:
-        yield
-    except ValueError as e:
-        msg = str(e)
-        if op != "svd" and msg.startswith("svd(): "):
-            raise ValueError(f"{op}(): {msg[len('svd(): '):]}") from None
-        raise
+class _as_op:
+    """``with _as_op(op):`` errors raised by the shared svd() path name the function the
+    user called. (A class rather than a generator-based context manager: the hot paths enter
+    it once per call.)"""
+
+    __slots__ = ("op",)
+
+    def __init__(self, op: str):
+        self.op = op
+
+    def __enter__(self) -> None:
+        pass
+
+    def __exit__(self, kind, error, traceback) -> bool:
+        if kind is not None and issubclass(kind, ValueError) and self.op != "svd":
+            msg = str(error)
+            if msg.startswith("svd(): "):
+                raise ValueError(f"{self.op}(): {msg[len('svd(): '):]}") from None
+        return False
 
 
 def svd(A: Tensor, full_matrices: bool = False, *, degenerate_tol: Optional[float] = None) -> SVDResult:
