@@ -113,6 +113,11 @@ def _candidates(Eflat: Tensor) -> Tensor:
                         torch.cat([tv - Rw, t]), torch.cat([tv - Rw, -t])])
 
 
+def _candidates_twice(Eflat: Tensor) -> Tuple[Tensor, Tensor]:
+    c = _candidates(Eflat)
+    return c, c
+
+
 def _cheirality(candidates: Tensor, x1: Tensor, x2: Tensor) -> Tensor:
     """``(B,)`` index of the candidate (of ``(B, 4, 12)``) with the most normalised rays
     ``x1, x2 (B, N, 3)`` triangulated in front of both cameras (the first, on ties).
@@ -218,10 +223,13 @@ def motion_with_covariance(E: Tensor, cov_E: Tensor, points1: Tensor, points2: T
     _check_pose_inputs(E, points1, points2, "motion_with_covariance")
     K1, K2 = (K.expand(E.shape[0], 3, 3) for K in (K1, K2))
     Eflat = E.flatten(-2)
-    candidates, idx = _chosen(Eflat, points1, points2, K1, K2)
+    # one evaluation of the candidates gives their values (as jacrev's aux) and Jacobians
+    J, candidates = torch.func.vmap(torch.func.jacrev(_candidates_twice, has_aux=True))(Eflat)
+    with torch.no_grad():
+        idx = _cheirality(candidates.detach(), _rays(points1, K1), _rays(points2, K2))
     rows = torch.arange(E.shape[0])
     y = candidates[rows, idx]
-    J = torch.func.vmap(torch.func.jacrev(_candidates))(Eflat)[rows, idx]  # (B, 12, 9)
+    J = J[rows, idx]  # (B, 12, 9)
     C = J @ cov_E @ J.mT
     return RelativePose(y[:, :9].reshape(-1, 3, 3), y[:, 9:], C[:, :9, :9], C[:, 9:, 9:])
 
