@@ -87,6 +87,30 @@ def test_torch_svd_gives_nan_where_we_do_not(monkeypatch):
     assert not bool(torch.isfinite(theirs).all())
 
 
+def test_motion_is_relative_pose_with_its_propagated_covariance():
+    """motion_with_covariance returns relative_pose's (R, t), and Λ = J Λ_E Jᵀ with J the
+    Jacobian of relative_pose itself (jacrev through the whole function, cheirality included),
+    for a noisy batch of two scenes."""
+    gen = torch.Generator().manual_seed(11)
+    Es, covs, p1s, p2s = [], [], [], []
+    s = scene(2)
+    for _ in range(2):
+        p1, p2 = add_noise(s.points1, 0.5, generator=gen), add_noise(s.points2, 0.5, generator=gen)
+        E, cov_E, _ = estimate(s, p1, p2, sigma=0.5)
+        Es.append(E), covs.append(cov_E), p1s.append(p1), p2s.append(p2)
+    E, cov_E, p1, p2 = torch.cat(Es), torch.cat(covs), torch.stack(p1s), torch.stack(p2s)
+    pose = motion_with_covariance(E, cov_E, p1, p2, s.K1, s.K2)
+    R, t = relative_pose(E, p1, p2, s.K1, s.K2)  # renormalises E to ||E|| = √2: rounding apart
+    torch.testing.assert_close(pose.R, R, atol=1e-13, rtol=0)
+    torch.testing.assert_close(pose.t, t, atol=1e-13, rtol=0)
+    for b in range(2):
+        J = torch.func.jacrev(lambda e: torch.cat([x.flatten() for x in relative_pose(e, p1[b : b + 1], p2[b : b + 1], s.K1, s.K2)]))(E[b : b + 1])
+        J = J.reshape(12, 9)
+        C = J @ cov_E[b] @ J.T
+        torch.testing.assert_close(pose.cov_R[b], C[:9, :9], atol=1e-12, rtol=1e-9)
+        torch.testing.assert_close(pose.cov_t[b], C[9:, 9:], atol=1e-12, rtol=1e-9)
+
+
 def monte_carlo_pose(s, sigma, n, seed):
     gen = torch.Generator().manual_seed(seed)
     p1 = add_noise(s.points1, sigma, n_samples=n, generator=gen)
