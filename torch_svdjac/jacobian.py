@@ -83,9 +83,8 @@ def svd_jacobian(
     """
     _check_matrix(A, "A", "svd_jacobian")
     tol = _check_tol(degenerate_tol, "svd_jacobian")
-    if type(max_bytes) is not int and (isinstance(max_bytes, bool) or not isinstance(max_bytes, numbers.Real)):
-        raise TypeError(f"svd_jacobian(): argument 'max_bytes' must be a non-negative number, got {max_bytes!r}")
-    if not max_bytes >= 0:
+    real = type(max_bytes) is int or (isinstance(max_bytes, numbers.Real) and not isinstance(max_bytes, bool))
+    if not (real and max_bytes >= 0):
         raise TypeError(f"svd_jacobian(): argument 'max_bytes' must be a non-negative number, got {max_bytes!r}")
     nbytes = jacobian_nbytes(A.shape, A.dtype)
     if nbytes > max_bytes:

@@ -114,6 +114,8 @@ def _candidates(Eflat: Tensor) -> Tensor:
 
 
 def _candidates_twice(Eflat: Tensor) -> Tuple[Tensor, Tensor]:
+    """The candidates as output and aux of ``jacrev(..., has_aux=True)``: their Jacobian and
+    values from one evaluation."""
     c = _candidates(Eflat)
     return c, c
 
@@ -141,13 +143,10 @@ def _rays(points: Tensor, K: Tensor) -> Tensor:
     return torch.cat([points, torch.ones_like(points[..., :1])], -1) @ torch.linalg.inv(K).mT
 
 
-def _chosen(Eflat: Tensor, points1: Tensor, points2: Tensor, K1: Tensor, K2: Tensor) -> Tuple[Tensor, Tensor]:
-    """The candidates of every E ``(B, 9)`` (``(B, 4, 12)``, differentiable) and the index
-    ``(B,)`` of the one cheirality picks."""
-    candidates = torch.func.vmap(_candidates)(Eflat)
+def _chosen(candidates: Tensor, points1: Tensor, points2: Tensor, K1: Tensor, K2: Tensor) -> Tensor:
+    """The index ``(B,)`` of the candidate (of ``(B, 4, 12)``) that cheirality picks."""
     with torch.no_grad():
-        idx = _cheirality(candidates.detach(), _rays(points1, K1), _rays(points2, K2))
-    return candidates, idx
+        return _cheirality(candidates.detach(), _rays(points1, K1), _rays(points2, K2))
 
 
 def relative_pose(E: Tensor, points1: Tensor, points2: Tensor, K1: Tensor, K2: Tensor) -> Tuple[Tensor, Tensor]:
@@ -168,8 +167,8 @@ def relative_pose(E: Tensor, points1: Tensor, points2: Tensor, K1: Tensor, K2: T
     K1, K2 = (K.expand(E.shape[0], 3, 3) for K in (K1, K2))
     Eflat = E.flatten(-2)
     Eflat = (2.0**0.5) * Eflat / Eflat.norm(dim=-1, keepdim=True)
-    candidates, idx = _chosen(Eflat, points1, points2, K1, K2)
-    y = candidates[torch.arange(E.shape[0]), idx]
+    candidates = torch.func.vmap(_candidates)(Eflat)
+    y = candidates[torch.arange(E.shape[0]), _chosen(candidates, points1, points2, K1, K2)]
     return y[:, :9].reshape(-1, 3, 3), y[:, 9:]
 
 
@@ -225,8 +224,7 @@ def motion_with_covariance(E: Tensor, cov_E: Tensor, points1: Tensor, points2: T
     Eflat = E.flatten(-2)
     # one evaluation of the candidates gives their values (as jacrev's aux) and Jacobians
     J, candidates = torch.func.vmap(torch.func.jacrev(_candidates_twice, has_aux=True))(Eflat)
-    with torch.no_grad():
-        idx = _cheirality(candidates.detach(), _rays(points1, K1), _rays(points2, K2))
+    idx = _chosen(candidates, points1, points2, K1, K2)
     rows = torch.arange(E.shape[0])
     y = candidates[rows, idx]
     J = J[rows, idx]  # (B, 12, 9)
