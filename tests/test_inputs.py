@@ -261,6 +261,25 @@ def test_parameter_and_inference_tensors(gen):
 
 
 # --------------------------------------------------------------------------- error messages
+def test_as_op_renames_only_svd_value_errors():
+    """The context manager behind those messages: a ValueError of the shared svd() path is
+    renamed, anything else passes through unchanged, and nothing is raised without an error."""
+    from torch_svdjac.linalg import _as_op
+
+    def raised(op, error):
+        with pytest.raises(type(error)) as info:
+            with _as_op(op):
+                raise error
+        return str(info.value)
+
+    assert raised("svd_jacobian", ValueError("svd(): argument 'A' is bad")) == "svd_jacobian(): argument 'A' is bad"
+    assert raised("svd", ValueError("svd(): argument 'A' is bad")) == "svd(): argument 'A' is bad"
+    assert raised("svdvals", ValueError("other op(): x")) == "other op(): x"
+    assert raised("svdvals", TypeError("svd(): x")) == "svd(): x"
+    with _as_op("svdvals"):
+        pass
+
+
 @pytest.mark.parametrize("case", ["non-finite", "tolerance"])
 def test_messages_name_the_called_op(case):
     """A user who called svdvals() or svd_jacobian() should not be told about svd()."""
