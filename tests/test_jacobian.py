@@ -11,7 +11,7 @@ import torch
 
 import torch_svdjac
 from torch_svdjac import reference
-from torch_svdjac.autograd import _use_kernels, _use_kernels_for
+from torch_svdjac.autograd import _use_kernels
 from torch_svdjac.jacobian import jacobian_nbytes
 from helpers import W, det_fixed, essential, torch_svd, with_spectrum
 
@@ -347,9 +347,9 @@ def _routing_cases():
 
 
 @pytest.mark.parametrize("name, call, expected", _routing_cases(), ids=[c[0] for c in _routing_cases()])
-def test_cheap_routing_agrees_with_use_kernels(name, call, expected):
-    """svd_jacobian's cheap check (_use_kernels_for) decides as _use_kernels does, inside
-    transforms, autograd and for subclasses and other devices alike."""
+def test_kernel_routing(name, call, expected):
+    """_use_kernels (svd_jacobian's routing, with its no-transform shortcut) decides right
+    inside transforms and autograd, and for subclasses and other devices."""
     seen = []
-    call(lambda x: seen.append((_use_kernels_for(x), _use_kernels(x))))
-    assert seen == [(expected, expected)]
+    call(lambda x: seen.append(_use_kernels(x)))
+    assert seen == [expected]

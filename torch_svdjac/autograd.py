@@ -67,27 +67,17 @@ def _refuse_forward_over_forward() -> None:
 def _use_kernels(*tensors: Optional[Tensor]) -> bool:
     """True when the C++ kernels may serve: CPU tensors whose result is not differentiated
     again. ``torch.is_grad_enabled()`` inside backward means create_graph=True; then, and
-    under transforms that differentiate the result, the reference path serves."""
-    ts = [t for t in tensors if t is not None]
-    if any(t.device.type != "cpu" for t in ts) or not _transforms_allow_kernels():
-        return False
-    return not (torch.is_grad_enabled() and any(t.requires_grad for t in ts))
-
-
-def _use_kernels_for(A: Tensor) -> bool:
-    """``_use_kernels(A)`` for one tensor, answered with a few attribute reads in the common
-    case: a plain CPU tensor, outside torch.compile and torch.func, that autograd will not
-    differentiate. The public functions call it first thing after a call that may have
-    written megabytes, when every Python step runs with cold caches."""
-    if (
-        type(A) is Tensor
-        and not torch.compiler.is_compiling()  # first: Dynamo cannot trace the stack below
-        and get_interpreter_stack() is None
-        and A.device.type == "cpu"
-        and not (A.requires_grad and torch.is_grad_enabled())
-    ):
-        return True
-    return _use_kernels(A)
+    under transforms that differentiate the result, the reference path serves. (Plain loops:
+    svd_jacobian asks this right after writing megabytes, when every Python step runs with
+    cold caches.)"""
+    grad = torch.is_grad_enabled()
+    tracked = False
+    for t in tensors:
+        if t is not None:
+            if t.device.type != "cpu":
+                return False
+            tracked = tracked or (grad and t.requires_grad)
+    return _transforms_allow_kernels() and not tracked
 
 
 def _forward(A: Tensor, full_matrices: bool):

@@ -10,7 +10,7 @@ from torch import Tensor
 
 from . import _ops, reference
 from ._align import align_svd
-from .autograd import _use_kernels_for
+from .autograd import _use_kernels
 from .linalg import _as_op, _check_matrix, _check_tol, svd
 
 __all__ = ["DEFAULT_MAX_BYTES", "SVDJacobian", "finite_difference_jacobian", "svd_jacobian"]
@@ -98,7 +98,7 @@ def svd_jacobian(
             "vector-Jacobian / Jacobian-vector products through torch_svdjac.svd (O(N³) each)."
         )
     with _as_op("svd_jacobian"):
-        if _use_kernels_for(A):
+        if _use_kernels(A):
             # Nothing will differentiate the result: skip the autograd.Function around the SVD.
             return SVDJacobian._make(_ops.svd_with_jacobian(A, tol))
         U, S, Vh = svd(A, degenerate_tol=tol)
