@@ -10,7 +10,8 @@ import pytest
 import torch
 
 import torch_svdjac
-from torch_svdjac import reference
+from torch._C._functorch import get_interpreter_stack
+from torch_svdjac import _ops, reference
 from torch_svdjac.autograd import _use_kernels
 from torch_svdjac.jacobian import jacobian_nbytes
 from helpers import W, det_fixed, essential, torch_svd, with_spectrum
@@ -353,3 +354,25 @@ def test_kernel_routing(name, call, expected):
     seen = []
     call(lambda x: seen.append(_use_kernels(x)))
     assert seen == [expected]
+
+
+@pytest.mark.parametrize("name, call, expected", _routing_cases(), ids=[c[0] for c in _routing_cases()])
+def test_svd_jacobian_routing(name, call, expected, monkeypatch):
+    """svd_jacobian itself, through its fast path or its checked path, calls the kernels in
+    exactly the contexts where _use_kernels allows them, and the answer is the reference's."""
+    calls = []
+    kernel = _ops.svd_with_jacobian
+    monkeypatch.setattr(_ops, "svd_with_jacobian", lambda *args: calls.append(args) or kernel(*args))
+    checked = []
+
+    def probe(x):
+        J = torch_svdjac.svd_jacobian(x)
+        if x.device.type == "cpu" and get_interpreter_stack() is None:  # values readable here
+            want = reference.svd_jacobian(J.U.detach(), J.S.detach(), J.Vh.detach(), None)
+            for got, ref in zip(J[3:], want):
+                torch.testing.assert_close(got.detach().as_subclass(torch.Tensor), ref, atol=1e-12, rtol=0)
+            checked.append(name)
+
+    call(probe)
+    assert bool(calls) == expected
+    assert checked == ([] if name in ("meta", "vmap", "func_grad", "jvp", "jvp_of_vmap") else [name])

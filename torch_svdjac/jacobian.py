@@ -10,8 +10,8 @@ from torch import Tensor
 
 from . import _ops, reference
 from ._align import align_svd
-from .autograd import _use_kernels
-from .linalg import _as_op, _check_matrix, _check_tol, svd
+from .autograd import _transforms_allow_kernels, _use_kernels
+from .linalg import _REAL_DTYPES, _as_op, _check_matrix, _check_tol, svd
 
 __all__ = ["DEFAULT_MAX_BYTES", "SVDJacobian", "finite_difference_jacobian", "svd_jacobian"]
 
@@ -81,6 +81,25 @@ def svd_jacobian(
         tensor([[1., 0.],
                 [0., 0.]], dtype=torch.float64)
     """
+    # The common call (a plain CPU tensor, default tolerance, an int budget, nothing that will
+    # differentiate the result), decided in as few Python steps as the checked path below
+    # would take to reach the same kernel call: it follows the previous call's megabytes of
+    # writes, when every step runs with cold caches (the checked path costs ~30 µs more at
+    # 32×32). Whatever fails a condition here takes the checked path, which names the problem.
+    if (
+        type(A) is Tensor
+        and degenerate_tol is None
+        and type(max_bytes) is int
+        and A.is_cpu
+        and A.dtype in _REAL_DTYPES
+        and A.ndim >= 2
+        and not (A.requires_grad and torch.is_grad_enabled())
+        and _transforms_allow_kernels()
+    ):
+        M, N = A.shape[-2:]
+        if A.numel() * min(M, N) * (M + 1 + N) * A.element_size() <= max_bytes:  # jacobian_nbytes
+            with _as_op("svd_jacobian"):
+                return SVDJacobian._make(_ops.svd_with_jacobian(A, None))
     _check_matrix(A, "A", "svd_jacobian")
     tol = _check_tol(degenerate_tol, "svd_jacobian")
     real = type(max_bytes) is int or (isinstance(max_bytes, numbers.Real) and not isinstance(max_bytes, bool))
