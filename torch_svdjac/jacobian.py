@@ -7,10 +7,11 @@ from typing import NamedTuple, Optional
 
 import torch
 from torch import Tensor
+from torch._C._functorch import get_interpreter_stack
 
 from . import _ops, reference
 from ._align import align_svd
-from .autograd import _transforms_allow_kernels, _use_kernels
+from .autograd import _use_kernels
 from .linalg import _REAL_DTYPES, _as_op, _check_matrix, _check_tol, svd
 
 __all__ = ["DEFAULT_MAX_BYTES", "SVDJacobian", "finite_difference_jacobian", "svd_jacobian"]
@@ -94,12 +95,15 @@ def svd_jacobian(
         and A.dtype in _REAL_DTYPES
         and A.ndim >= 2
         and not (A.requires_grad and torch.is_grad_enabled())
-        and _transforms_allow_kernels()
+        and get_interpreter_stack() is None  # no torch.func transform (Dynamo breaks the graph here)
     ):
         M, N = A.shape[-2:]
         if A.numel() * min(M, N) * (M + 1 + N) * A.element_size() <= max_bytes:  # jacobian_nbytes
-            with _as_op("svd_jacobian"):
+            try:
                 return SVDJacobian._make(_ops.svd_with_jacobian(A, None))
+            except ValueError as error:
+                _as_op("svd_jacobian").__exit__(ValueError, error, None)  # raises it renamed, if it names svd()
+                raise
     _check_matrix(A, "A", "svd_jacobian")
     tol = _check_tol(degenerate_tol, "svd_jacobian")
     real = type(max_bytes) is int or (isinstance(max_bytes, numbers.Real) and not isinstance(max_bytes, bool))
