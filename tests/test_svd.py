@@ -49,6 +49,26 @@ def test_lapack_path_reproduces_torch(gen, shape, full_matrices, dtype):
     assert torch.equal(U, U2 * su) and torch.equal(Vh, Vh2 * sv[:, None])
 
 
+@pytest.mark.parametrize("shape", [(2, 8193, 3), (2, 3, 8193)])
+def test_fallback_above_direct_gesdd_sizes(gen, shape):
+    """Above 8192 rows or columns the svd leaves its direct ?gesdd call (a bound on LAPACK's
+    32-bit sizes) for at::linalg_svd: the same factors as torch, up to the sign convention,
+    and non-finite input is still refused with its batch index."""
+    A = torch.randn(shape, generator=gen, dtype=torch.float64)
+    with torch.profiler.profile() as prof:
+        U, S, Vh = torch_svdjac.svd(A)
+    assert "aten::linalg_svd" in {e.name for e in prof.events()}  # the fallback served
+    U2, S2, Vh2 = torch.linalg.svd(A, full_matrices=False)
+    assert torch.equal(S, S2)
+    su = torch.sign((U * U2).sum(-2, keepdim=True))
+    sv = torch.sign((Vh * Vh2).sum(-1, keepdim=True))
+    assert torch.equal(su.mT, sv)
+    assert torch.equal(U, U2 * su) and torch.equal(Vh, Vh2 * sv)
+    A[1, 2, 1] = math.nan
+    with pytest.raises(ValueError, match=r"non-finite.*batch index \(1,\)"):
+        torch_svdjac.svd(A)
+
+
 def test_result_is_named_tuple(gen):
     A = torch.randn(4, 3, generator=gen, dtype=torch.float64)
     out = torch_svdjac.svd(A)
