@@ -85,7 +85,7 @@ def svd_jacobian(
     # The common call (a plain CPU tensor, default tolerance, an int budget, nothing that will
     # differentiate the result), decided in as few Python steps as the checked path below
     # would take to reach the same kernel call: it follows the previous call's megabytes of
-    # writes, when every step runs with cold caches (the checked path costs ~30 µs more at
+    # writes, when every step runs with cold caches (the checked path costs ~20 µs more at
     # 32×32). Whatever fails a condition here takes the checked path, which names the problem.
     if (
         type(A) is Tensor
