@@ -8,6 +8,7 @@ import sys
 import mpmath
 import pytest
 import torch
+import torch.autograd.forward_ad as forward_ad
 
 import torch_svdjac
 from torch._C._functorch import get_interpreter_stack
@@ -322,8 +323,10 @@ class TestInputs:
 
 # ------------------------------------------------------------------ which path serves a call
 def _routing_cases():
-    """(name, call, expected): call(probe) runs probe(x) on what svd_jacobian would see;
-    expected: whether the C++ kernels may serve it (nothing differentiates the result)."""
+    """(name, call, rules, primal): call(probe) runs probe(x) on what the code would see.
+    rules: whether _use_kernels lets the kernels serve a derivative rule there (the innermost
+    jvp level takes a jvp rule's result as the tangent itself); primal: whether they may serve
+    svd_jacobian, whose result any grad or jvp level, or forward-AD level, differentiates."""
     A = torch.randn(3, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
 
     class Subclass(torch.Tensor):
@@ -333,33 +336,49 @@ def _routing_cases():
         with torch.no_grad():
             probe(A.clone().requires_grad_())
 
+    def dual(probe):
+        with forward_ad.dual_level():
+            probe(forward_ad.make_dual(A, torch.ones_like(A)))
+
+    def in_dual_level(probe):
+        with forward_ad.dual_level():
+            probe(A)
+
     return [
-        ("plain", lambda probe: probe(A), True),
-        ("requires_grad", lambda probe: probe(A.clone().requires_grad_()), False),
-        ("requires_grad_under_no_grad", no_grad, True),
-        ("parameter", lambda probe: probe(torch.nn.Parameter(A.clone())), False),
-        ("subclass", lambda probe: probe(A.as_subclass(Subclass)), True),
-        ("meta", lambda probe: probe(torch.empty(3, 3, device="meta", dtype=torch.float64)), False),
-        ("vmap", lambda probe: torch.func.vmap(lambda x: probe(x) or x)(A.unsqueeze(0)), True),
-        ("func_grad", lambda probe: torch.func.grad(lambda x: (probe(x) or x).sum())(A), False),
-        ("jvp", lambda probe: torch.func.jvp(lambda x: probe(x) or x, (A,), (A,)), True),
-        ("jvp_of_vmap", lambda probe: torch.func.jvp(torch.func.vmap(lambda x: probe(x) or x), (A[None],), (A[None],)), False),
+        ("plain", lambda probe: probe(A), True, True),
+        ("requires_grad", lambda probe: probe(A.clone().requires_grad_()), False, False),
+        ("requires_grad_under_no_grad", no_grad, True, True),
+        ("parameter", lambda probe: probe(torch.nn.Parameter(A.clone())), False, False),
+        ("subclass", lambda probe: probe(A.as_subclass(Subclass)), True, True),
+        ("meta", lambda probe: probe(torch.empty(3, 3, device="meta", dtype=torch.float64)), False, False),
+        ("vmap", lambda probe: torch.func.vmap(lambda x: probe(x) or x)(A.unsqueeze(0)), True, True),
+        ("func_grad", lambda probe: torch.func.grad(lambda x: (probe(x) or x).sum())(A), False, False),
+        ("jvp", lambda probe: torch.func.jvp(lambda x: probe(x) or x, (A,), (A,)), True, False),
+        ("jvp_of_vmap", lambda probe: torch.func.jvp(torch.func.vmap(lambda x: probe(x) or x), (A[None],), (A[None],)), False, False),
+        ("vmap_of_jvp", lambda probe: torch.func.vmap(lambda x: torch.func.jvp(lambda y: probe(y) or y, (x,), (x,))[0])(A[None]), True, False),
+        ("forward_ad_dual", dual, False, False),
+        ("forward_ad_level_plain_tensor", in_dual_level, True, False),
     ]
 
 
-@pytest.mark.parametrize("name, call, expected", _routing_cases(), ids=[c[0] for c in _routing_cases()])
-def test_kernel_routing(name, call, expected):
-    """_use_kernels (svd_jacobian's routing, with its no-transform shortcut) decides right
-    inside transforms and autograd, and for subclasses and other devices."""
+_CASES = _routing_cases()
+_IDS = [c[0] for c in _CASES]
+
+
+@pytest.mark.parametrize("name, call, rules, primal", _CASES, ids=_IDS)
+def test_kernel_routing(name, call, rules, primal):
+    """_use_kernels (the derivative rules' routing, with its no-transform shortcut) decides
+    right inside transforms and autograd, and for subclasses and other devices."""
     seen = []
     call(lambda x: seen.append(_use_kernels(x)))
-    assert seen == [expected]
+    assert seen == [rules]
 
 
-@pytest.mark.parametrize("name, call, expected", _routing_cases(), ids=[c[0] for c in _routing_cases()])
-def test_svd_jacobian_routing(name, call, expected, monkeypatch):
+@pytest.mark.parametrize("name, call, rules, primal", _CASES, ids=_IDS)
+def test_svd_jacobian_routing(name, call, rules, primal, monkeypatch):
     """svd_jacobian itself, through its fast path or its checked path, calls the kernels in
-    exactly the contexts where _use_kernels allows them, and the answer is the reference's."""
+    exactly the contexts where nothing differentiates its result, and the answer is the
+    reference's."""
     calls = []
     kernel = _ops.svd_with_jacobian
     monkeypatch.setattr(_ops, "svd_with_jacobian", lambda *args: calls.append(args) or kernel(*args))
@@ -374,5 +393,24 @@ def test_svd_jacobian_routing(name, call, expected, monkeypatch):
             checked.append(name)
 
     call(probe)
-    assert bool(calls) == expected
-    assert checked == ([] if name in ("meta", "vmap", "func_grad", "jvp", "jvp_of_vmap") else [name])
+    assert bool(calls) == primal
+    transformed = ("meta", "vmap", "func_grad", "jvp", "jvp_of_vmap", "vmap_of_jvp")
+    assert checked == ([] if name in transformed else [name])
+
+
+@pytest.mark.parametrize("shape", [(3, 3), (5, 4)])
+def test_forward_mode_through_svd_jacobian(gen, shape):
+    """Tangents of svd_jacobian's outputs, by torch.func.jvp and by forward_ad dual tensors,
+    are its central differences (the kernels, which have no derivative, must not serve)."""
+    A = torch.randn(shape, generator=gen, dtype=torch.float64)
+    T = torch.randn(shape, generator=gen, dtype=torch.float64)
+    h = 1e-6
+    plus, minus = torch_svdjac.svd_jacobian(A + h * T), torch_svdjac.svd_jacobian(A - h * T)
+    _, by_jvp = torch.func.jvp(lambda A: tuple(torch_svdjac.svd_jacobian(A)), (A,), (T,))
+    with forward_ad.dual_level():
+        by_dual = [forward_ad.unpack_dual(t).tangent for t in torch_svdjac.svd_jacobian(forward_ad.make_dual(A, T))]
+    for p, m, tj, td in zip(plus, minus, by_jvp, by_dual):
+        fd = (p - m) / (2 * h)
+        assert fd.abs().max() > 1e-3  # the tangent is not trivially zero
+        torch.testing.assert_close(tj, fd, atol=1e-6, rtol=1e-6)
+        torch.testing.assert_close(td, fd, atol=1e-6, rtol=1e-6)

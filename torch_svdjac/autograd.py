@@ -67,17 +67,33 @@ def _refuse_forward_over_forward() -> None:
 def _use_kernels(*tensors: Optional[Tensor]) -> bool:
     """True when the C++ kernels may serve: CPU tensors whose result is not differentiated
     again. ``torch.is_grad_enabled()`` inside backward means create_graph=True; then, and
-    under transforms that differentiate the result, the reference path serves. (Plain loops:
-    svd_jacobian asks this right after writing megabytes, when every Python step runs with
-    cold caches.)"""
+    under transforms that differentiate the result, or for a dual tensor of
+    ``torch.autograd.forward_ad``, the reference path serves. (Plain loops: svd_jacobian asks
+    this right after writing megabytes, when every Python step runs with cold caches.)"""
     grad = torch.is_grad_enabled()
+    # A forward-AD level of its own (torch.func's jvp also opens one; its interpreters decide).
+    dual_level = getattr(forward_ad, "_current_level", 0) >= 0 and get_interpreter_stack() is None
     tracked = False
     for t in tensors:
         if t is not None:
             if t.device.type != "cpu":
                 return False
             tracked = tracked or (grad and t.requires_grad)
+            if dual_level and forward_ad.unpack_dual(t).tangent is not None:
+                return False
     return _transforms_allow_kernels() and not tracked
+
+
+def _nothing_differentiates_primals() -> bool:
+    """Whether a primal result (what a user's call returns, as opposed to a derivative rule's)
+    escapes differentiation: no torch.func grad or jvp level and no forward-AD dual level.
+    Stricter than _transforms_allow_kernels, which lets the innermost jvp level through
+    because there the jvp rule's result is itself the tangent."""
+    if getattr(forward_ad, "_current_level", 0) >= 0:
+        return False
+    if get_interpreter_stack() is None:
+        return True
+    return not any(i.key() in (TransformType.Grad, TransformType.Jvp) for i in retrieve_all_functorch_interpreters())
 
 
 def _forward(A: Tensor, full_matrices: bool):

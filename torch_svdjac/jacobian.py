@@ -6,12 +6,13 @@ import numbers
 from typing import NamedTuple, Optional
 
 import torch
+import torch.autograd.forward_ad as forward_ad
 from torch import Tensor
 from torch._C._functorch import get_interpreter_stack
 
 from . import _ops, reference
 from ._align import align_svd
-from .autograd import _use_kernels
+from .autograd import _nothing_differentiates_primals, _use_kernels
 from .linalg import _REAL_DTYPES, _as_op, _check_matrix, _check_tol, svd
 
 __all__ = ["DEFAULT_MAX_BYTES", "SVDJacobian", "finite_difference_jacobian", "svd_jacobian"]
@@ -96,6 +97,7 @@ def svd_jacobian(
         and A.ndim >= 2
         and not (A.requires_grad and torch.is_grad_enabled())
         and get_interpreter_stack() is None  # no torch.func transform (Dynamo breaks the graph here)
+        and getattr(forward_ad, "_current_level", 0) < 0  # no forward-AD dual level
     ):
         M, N = A.shape[-2:]
         if A.numel() * min(M, N) * (M + 1 + N) * A.element_size() <= max_bytes:  # jacobian_nbytes
@@ -121,7 +123,7 @@ def svd_jacobian(
             "vector-Jacobian / Jacobian-vector products through torch_svdjac.svd (O(N³) each)."
         )
     with _as_op("svd_jacobian"):
-        if _use_kernels(A):
+        if _use_kernels(A) and _nothing_differentiates_primals():
             # Nothing will differentiate the result: skip the autograd.Function around the SVD.
             return SVDJacobian._make(_ops.svd_with_jacobian(A, tol))
         U, S, Vh = svd(A, degenerate_tol=tol)
