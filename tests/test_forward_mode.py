@@ -81,3 +81,26 @@ def test_forward_ad_module(gen):
 
     _, theirs = torch.func.jvp(fn_torch, (A,), (dA,))
     torch.testing.assert_close(tangent, theirs, atol=1e-10, rtol=0)
+
+
+@pytest.mark.parametrize("fn", ["svdvals", "svd_U"])
+def test_forward_over_reverse_with_dual_tensors(gen, fn):
+    """Forward AD (dual tensors) over a plain backward, without create_graph: the backward's
+    result is differentiated by the dual level, so the kernels (no derivative) must not serve.
+    Against torch on the same non-degenerate, gauge-invariant function."""
+    A = torch.randn(4, 3, generator=gen, dtype=torch.float64)
+    dA = torch.randn(4, 3, generator=gen, dtype=torch.float64)
+
+    def loss(svd, X):
+        U, S, _ = svd(X)
+        return S.pow(3).sum() if fn == "svdvals" else (U[:, :2] @ U[:, :2].T).pow(2).sum() * S[0]
+
+    tangents = []
+    for svd in (lambda X: torch_svdjac.svd(X), torch_svd):
+        with fwAD.dual_level():
+            X = fwAD.make_dual(A.clone().requires_grad_(), dA)
+            (g,) = torch.autograd.grad(loss(svd, X), X)
+            tangents.append(fwAD.unpack_dual(g).tangent)
+    ours, theirs = tangents
+    assert ours is not None and theirs.abs().max() > 1e-3
+    torch.testing.assert_close(ours, theirs, atol=1e-10, rtol=1e-10)

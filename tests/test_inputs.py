@@ -56,8 +56,31 @@ def test_not_a_tensor(op, value):
         OPS[op](value)
 
 
+@pytest.mark.filterwarnings("ignore:Sparse CSR tensor support is in beta")  # torch's own notice
+@pytest.mark.parametrize("op", ALL_OPS)
+@pytest.mark.parametrize("make", [torch.Tensor.to_sparse, torch.Tensor.to_sparse_csr], ids=["coo", "csr"])
+def test_sparse_refused(op, make):
+    with pytest.raises(TypeError, match=rf"{op}\(\): argument 'A' must be a dense \(strided\) tensor, got layout"):
+        ALL_OPS[op](make(torch.eye(3, dtype=torch.float64)))
+
+
+def test_finite_differences_refuse_meta():
+    with pytest.raises(ValueError, match="argument 'A' is a meta tensor"):
+        torch_svdjac.finite_difference_jacobian(torch.empty(3, 3, device="meta", dtype=torch.float64))
+
+
+@pytest.mark.parametrize(
+    "step, error",
+    [(True, TypeError), ("1e-3", TypeError), (0.0, ValueError), (-1, ValueError), (math.nan, ValueError),
+     (math.inf, ValueError), (10**400, ValueError)],
+)
+def test_bad_step(step, error):
+    with pytest.raises(error, match="argument 'step' must be a positive"):
+        torch_svdjac.finite_difference_jacobian(torch.eye(3, dtype=torch.float64), step=step)
+
+
 @pytest.mark.parametrize("op", ["svdvals", "svd_jacobian"])
-@pytest.mark.parametrize("tol", [-1.0, math.nan, math.inf])
+@pytest.mark.parametrize("tol", [-1.0, math.nan, math.inf, 10**400, -(10**400)])
 def test_bad_tolerance(op, tol):
     with pytest.raises(ValueError, match="argument 'degenerate_tol' must be a finite number >= 0"):
         OPS[op](torch.eye(3, dtype=torch.float64), degenerate_tol=tol)

@@ -297,9 +297,12 @@ class TestInputs:
         with pytest.raises(ValueError, match="step"):
             torch_svdjac.finite_difference_jacobian(torch.eye(3), step=-1.0)
 
-    @pytest.mark.parametrize("max_bytes", [True, -1, math.nan, "1e9", None])
-    def test_max_bytes_must_be_a_non_negative_number(self, max_bytes):
-        with pytest.raises(TypeError, match="argument 'max_bytes' must be a non-negative number"):
+    @pytest.mark.parametrize(
+        "max_bytes, error",
+        [(True, TypeError), ("1e9", TypeError), (None, TypeError), (-1, ValueError), (-0.5, ValueError), (math.nan, ValueError)],
+    )
+    def test_max_bytes_must_be_a_non_negative_number(self, max_bytes, error):
+        with pytest.raises(error, match="argument 'max_bytes' must be a non-negative number"):
             torch_svdjac.svd_jacobian(torch.eye(3), max_bytes=max_bytes)
 
     def test_max_bytes_accepts_any_real(self):
@@ -313,12 +316,30 @@ class TestInputs:
     def test_empty(self):
         J = torch_svdjac.svd_jacobian(torch.zeros(0, 3, 2, dtype=torch.float64))
         assert J.dU.shape == (0, 3, 2, 3, 2) and J.dS.shape == (0, 2, 3, 2) and J.dVh.shape == (0, 2, 2, 3, 2)
-        fd = torch_svdjac.finite_difference_jacobian(torch.zeros(0, 3, 2, dtype=torch.float64))
-        assert fd.dU.shape == J.dU.shape
+
+    @pytest.mark.parametrize("shape", [(0, 3, 2), (3, 0), (0, 3), (2, 3, 0), (2, 0, 0)])
+    def test_empty_finite_differences(self, shape):
+        A = torch.zeros(shape, dtype=torch.float64)
+        J, fd = torch_svdjac.svd_jacobian(A), torch_svdjac.finite_difference_jacobian(A)
+        assert [t.shape for t in fd] == [t.shape for t in J]
 
     def test_differentiable_when_input_requires_grad(self, gen):
         A = torch.randn(3, 3, generator=gen, dtype=torch.float64, requires_grad=True)
         assert torch.autograd.gradcheck(lambda A: torch_svdjac.svd_jacobian(A).dS, (A,))
+
+
+def test_explicit_tolerance_is_honoured(gen):
+    """degenerate_tol merges singular values closer than it (D8): a gap of 1e-9 counts as a
+    repeated pair under tol = 1e-6 (bounded Jacobian, the reference's with that tol) and as
+    distinct under the default (entries ~1/gap)."""
+    Q1, _ = torch.linalg.qr(torch.randn(3, 3, generator=gen, dtype=torch.float64))
+    Q2, _ = torch.linalg.qr(torch.randn(3, 3, generator=gen, dtype=torch.float64))
+    A = Q1 @ torch.diag(torch.tensor([2.0, 2.0 + 1e-9, 1.0], dtype=torch.float64)) @ Q2.T
+    J = torch_svdjac.svd_jacobian(A, degenerate_tol=1e-6)
+    for got, want in zip(J[3:], reference.svd_jacobian(J.U, J.S, J.Vh, 1e-6)):
+        torch.testing.assert_close(got, want, atol=1e-12, rtol=0)
+    assert J.dU.abs().max() < 10
+    assert torch_svdjac.svd_jacobian(A).dU.abs().max() > 1e6
 
 
 # ------------------------------------------------------------------ which path serves a call

@@ -14,7 +14,7 @@ from typing import Optional
 import torch
 import torch.autograd.forward_ad as forward_ad
 from torch import Tensor
-from torch._C._functorch import TransformType, get_interpreter_stack
+from torch._C._functorch import TransformType, get_interpreter_stack, is_legacy_batchedtensor
 from torch._functorch.pyfunctorch import retrieve_all_functorch_interpreters
 
 from . import _ops, reference
@@ -68,8 +68,7 @@ def _use_kernels(*tensors: Optional[Tensor]) -> bool:
     """True when the C++ kernels may serve: CPU tensors whose result is not differentiated
     again. ``torch.is_grad_enabled()`` inside backward means create_graph=True; then, and
     under transforms that differentiate the result, or for a dual tensor of
-    ``torch.autograd.forward_ad``, the reference path serves. (Plain loops: svd_jacobian asks
-    this right after writing megabytes, when every Python step runs with cold caches.)"""
+    ``torch.autograd.forward_ad``, the reference path serves."""
     grad = torch.is_grad_enabled()
     # A forward-AD level of its own (torch.func's jvp also opens one; its interpreters decide).
     dual_level = getattr(forward_ad, "_current_level", 0) >= 0 and get_interpreter_stack() is None
@@ -79,8 +78,8 @@ def _use_kernels(*tensors: Optional[Tensor]) -> bool:
             if t.device.type != "cpu":
                 return False
             tracked = tracked or (grad and t.requires_grad)
-            if dual_level and forward_ad.unpack_dual(t).tangent is not None:
-                return False
+            if dual_level and (is_legacy_batchedtensor(t) or forward_ad.unpack_dual(t).tangent is not None):
+                return False  # (legacy-vmap tensors, e.g. gradcheck's batched checks, cannot be unpacked)
     return _transforms_allow_kernels() and not tracked
 
 

@@ -13,7 +13,7 @@ from torch._C._functorch import get_interpreter_stack
 from . import _ops, reference
 from ._align import align_svd
 from .autograd import _nothing_differentiates_primals, _use_kernels
-from .linalg import _REAL_DTYPES, _as_op, _check_matrix, _check_tol, svd
+from .linalg import _REAL_DTYPES, _as_float, _as_op, _check_matrix, _check_tol, svd
 
 __all__ = ["DEFAULT_MAX_BYTES", "SVDJacobian", "finite_difference_jacobian", "svd_jacobian"]
 
@@ -67,13 +67,18 @@ def svd_jacobian(
             cost O(N³) each.
 
     Returns:
-        :class:`SVDJacobian` ``(U, S, Vh, dU, dS, dVh)``. When ``A`` requires grad (and grad
-        mode is on), all six are differentiable: the factors come from :func:`torch_svdjac.svd`
-        and the Jacobian from ``reference.py``; otherwise the C++ kernels compute them.
+        :class:`SVDJacobian` ``(U, S, Vh, dU, dS, dVh)``. The C++ kernels compute them when
+        nothing will differentiate the result. When something will (``A`` requires grad in
+        grad mode, a ``torch.func`` grad or jvp transform, a forward-AD dual level), or ``A``
+        is not on the CPU, the factors come from :func:`torch_svdjac.svd` and the Jacobian
+        from ``reference.py``, and all six are differentiable.
 
     Raises:
-        ValueError: the output would exceed ``max_bytes`` (the message states its size), or
-            any condition :func:`torch_svdjac.svd` rejects.
+        TypeError: ``A`` is not a dense float32/float64 tensor, or ``max_bytes`` or
+            ``degenerate_tol`` is not a number.
+        ValueError: the output would exceed ``max_bytes`` (the message states its size), a
+            negative ``max_bytes`` or ``degenerate_tol``, or any condition
+            :func:`torch_svdjac.svd` rejects (fewer than 2 dims, non-finite entries).
 
     Example:
         >>> import torch, torch_svdjac
@@ -84,8 +89,8 @@ def svd_jacobian(
                 [0., 0.]], dtype=torch.float64)
     """
     # The common call (a plain CPU tensor, default tolerance, an int budget, nothing that will
-    # differentiate the result), decided in as few Python steps as the checked path below
-    # would take to reach the same kernel call: it follows the previous call's megabytes of
+    # differentiate the result), decided in fewer Python steps than the checked path below
+    # takes to reach the same kernel call: it follows the previous call's megabytes of
     # writes, when every step runs with cold caches (the checked path costs ~20 µs more at
     # 32×32). Whatever fails a condition here takes the checked path, which names the problem.
     if (
@@ -95,6 +100,7 @@ def svd_jacobian(
         and A.is_cpu
         and A.dtype in _REAL_DTYPES
         and A.ndim >= 2
+        and A.layout is torch.strided
         and not (A.requires_grad and torch.is_grad_enabled())
         and get_interpreter_stack() is None  # no torch.func transform (Dynamo breaks the graph here)
         and getattr(forward_ad, "_current_level", 0) < 0  # no forward-AD dual level
@@ -108,9 +114,10 @@ def svd_jacobian(
                 raise
     _check_matrix(A, "A", "svd_jacobian")
     tol = _check_tol(degenerate_tol, "svd_jacobian")
-    real = type(max_bytes) is int or (isinstance(max_bytes, numbers.Real) and not isinstance(max_bytes, bool))
-    if not (real and max_bytes >= 0):
+    if type(max_bytes) is not int and (isinstance(max_bytes, bool) or not isinstance(max_bytes, numbers.Real)):
         raise TypeError(f"svd_jacobian(): argument 'max_bytes' must be a non-negative number, got {max_bytes!r}")
+    if not max_bytes >= 0:  # also NaN
+        raise ValueError(f"svd_jacobian(): argument 'max_bytes' must be a non-negative number, got {max_bytes!r}")
     nbytes = jacobian_nbytes(A.shape, A.dtype)
     if nbytes > max_bytes:
         *batch, M, N = A.shape
@@ -148,13 +155,19 @@ def finite_difference_jacobian(A: Tensor, *, step: Optional[float] = None) -> SV
         :class:`SVDJacobian` in the layout of :func:`svd_jacobian` (not differentiable).
     """
     _check_matrix(A, "A", "finite_difference_jacobian")
-    if step is not None and not (math.isfinite(step) and step > 0):
-        raise ValueError(f"finite_difference_jacobian(): argument 'step' must be a positive number, got {step!r}")
+    if A.device.type == "meta":
+        raise ValueError("finite_difference_jacobian(): argument 'A' is a meta tensor; differences need its values")
+    if step is not None:
+        if isinstance(step, bool) or not isinstance(step, numbers.Real):
+            raise TypeError(f"finite_difference_jacobian(): argument 'step' must be a positive number, got {step!r}")
+        if not (math.isfinite(_as_float(step)) and step > 0):
+            raise ValueError(f"finite_difference_jacobian(): argument 'step' must be a positive finite number, got {step!r}")
+        step = float(step)
     *batch, M, N = A.shape
     K = min(M, N)
     with torch.no_grad(), _as_op("finite_difference_jacobian"):
         U, S, Vh = svd(A)
-        flat = [t.reshape(-1, *t.shape[len(batch):]) for t in (A, U, S, Vh)]
+        flat = [t.reshape(math.prod(batch), *t.shape[len(batch):]) for t in (A, U, S, Vh)]  # (-1 fails at M N = 0)
         eye = torch.eye(M * N, dtype=A.dtype, device=A.device).view(M * N, M, N)
         out = {"dU": [], "dS": [], "dVh": []}
         for a, u, s, vh in zip(*flat):

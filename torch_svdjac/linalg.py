@@ -33,10 +33,20 @@ def _check_matrix(A, name: str, op: str) -> None:
         )
     if A.dtype not in _REAL_DTYPES:
         raise TypeError(f"{op}(): argument '{name}' must be float32 or float64, got {A.dtype}")
+    if A.layout is not torch.strided:
+        raise TypeError(f"{op}(): argument '{name}' must be a dense (strided) tensor, got layout {A.layout}")
     if A.dim() < 2:
         raise ValueError(
             f"{op}(): argument '{name}' must have at least 2 dimensions (..., M, N), got shape {tuple(A.shape)}"
         )
+
+
+def _as_float(x: numbers.Real) -> float:
+    """float(x), with reals beyond float's range (e.g. 10**400) as ±inf instead of OverflowError."""
+    try:
+        return float(x)
+    except OverflowError:
+        return math.inf if x > 0 else -math.inf
 
 
 def _check_tol(degenerate_tol, op: str) -> Optional[float]:
@@ -46,7 +56,7 @@ def _check_tol(degenerate_tol, op: str) -> Optional[float]:
         raise TypeError(f"{op}(): argument 'degenerate_tol' must be a Python float or None, not a Tensor")
     if isinstance(degenerate_tol, bool) or not isinstance(degenerate_tol, numbers.Real):
         raise TypeError(f"{op}(): argument 'degenerate_tol' must be a Python float or None, got {type(degenerate_tol).__name__}")
-    tol = float(degenerate_tol)
+    tol = _as_float(degenerate_tol)
     if not (math.isfinite(tol) and tol >= 0.0):
         raise ValueError(f"{op}(): argument 'degenerate_tol' must be a finite number >= 0, got {degenerate_tol!r}")
     return tol
