@@ -325,7 +325,7 @@ class TestInputs:
 
     def test_differentiable_when_input_requires_grad(self, gen):
         A = torch.randn(3, 3, generator=gen, dtype=torch.float64, requires_grad=True)
-        assert torch.autograd.gradcheck(lambda A: torch_svdjac.svd_jacobian(A).dS, (A,))
+        assert torch.autograd.gradcheck(lambda A: tuple(torch_svdjac.svd_jacobian(A)), (A,))
 
 
 def test_explicit_tolerance_is_honoured(gen):
