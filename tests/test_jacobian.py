@@ -435,3 +435,33 @@ def test_forward_mode_through_svd_jacobian(gen, shape):
         assert fd.abs().max() > 1e-3  # the tangent is not trivially zero
         torch.testing.assert_close(tj, fd, atol=1e-6, rtol=1e-6)
         torch.testing.assert_close(td, fd, atol=1e-6, rtol=1e-6)
+
+
+def test_reverse_and_second_order_through_svd_jacobian(gen):
+    """jacrev and jacfwd of svd_jacobian's dS, and the hessian of a loss on it, equal central
+    differences (README: svd_jacobian is itself differentiable under these transforms)."""
+    A = torch.randn(3, 3, generator=gen, dtype=torch.float64)
+    h = 1e-6
+    basis = torch.eye(9, dtype=torch.float64).view(9, 3, 3)
+
+    def central(f):  # (*f(A).shape, 3, 3)
+        d = torch.stack([(f(A + h * E) - f(A - h * E)) / (2 * h) for E in basis], -1)
+        return d.reshape(*d.shape[:-1], 3, 3)
+
+    dS = lambda A: torch_svdjac.svd_jacobian(A).dS
+    fd = central(dS)
+    assert fd.abs().max() > 1e-2
+    torch.testing.assert_close(torch.func.jacrev(dS)(A), fd, atol=1e-6, rtol=0)
+    torch.testing.assert_close(torch.func.jacfwd(dS)(A), fd, atol=1e-6, rtol=0)
+    loss = lambda A: torch_svdjac.svd_jacobian(A).dS.pow(2).sum()
+    torch.testing.assert_close(torch.func.hessian(loss)(A), central(torch.func.grad(loss)), atol=1e-6, rtol=0)
+
+
+@pytest.mark.filterwarnings("ignore:Dynamo does not know how to trace the builtin")  # the graph break
+def test_compiles_with_a_graph_break():
+    """Under torch.compile (without fullgraph: its routing check breaks the graph)
+    svd_jacobian gives the eager answer (README)."""
+    A = torch.randn(4, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    f = lambda A: torch_svdjac.svd_jacobian(A).dU.sum()
+    torch._dynamo.reset()
+    torch.testing.assert_close(torch.compile(f, backend="eager")(A), f(A), atol=0, rtol=0)

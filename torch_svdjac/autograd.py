@@ -27,7 +27,7 @@ def _transforms_allow_kernels() -> bool:
     rules and the innermost jvp level consumes the jvp rule's result as a tangent; any
     grad level, or a jvp level outside another transform, would differentiate it again.
     """
-    if not torch.compiler.is_compiling() and get_interpreter_stack() is None:
+    if get_interpreter_stack() is None:
         return True  # no transform (the common case, without building the interpreter list)
     interpreters = retrieve_all_functorch_interpreters()  # outermost first
     for i, interpreter in enumerate(interpreters):

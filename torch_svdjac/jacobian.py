@@ -102,7 +102,10 @@ def svd_jacobian(
         and A.ndim >= 2
         and A.layout is torch.strided
         and not (A.requires_grad and torch.is_grad_enabled())
-        and get_interpreter_stack() is None  # no torch.func transform (Dynamo breaks the graph here)
+        # No torch.func transform. (Today's torch.func.jvp also opens a forward-AD level, which
+        # the next check refuses, and grad makes A require grad: this guards against that
+        # changing. Dynamo cannot trace it and breaks the graph here.)
+        and get_interpreter_stack() is None
         and getattr(forward_ad, "_current_level", 0) < 0  # no forward-AD dual level
     ):
         M, N = A.shape[-2:]
@@ -114,7 +117,7 @@ def svd_jacobian(
                 raise
     _check_matrix(A, "A", "svd_jacobian")
     tol = _check_tol(degenerate_tol, "svd_jacobian")
-    if type(max_bytes) is not int and (isinstance(max_bytes, bool) or not isinstance(max_bytes, numbers.Real)):
+    if isinstance(max_bytes, bool) or not isinstance(max_bytes, numbers.Real):
         raise TypeError(f"svd_jacobian(): argument 'max_bytes' must be a non-negative number, got {max_bytes!r}")
     if not max_bytes >= 0:  # also NaN
         raise ValueError(f"svd_jacobian(): argument 'max_bytes' must be a non-negative number, got {max_bytes!r}")
