@@ -109,3 +109,24 @@ def test_compile_fullgraph(A, backend):
     train_loss(y).backward()
     torch.testing.assert_close(loss, train_loss(A))
     torch.testing.assert_close(x.grad, y.grad)
+
+
+@pytest.mark.parametrize("transform", ["jvp", "jacfwd"])
+@pytest.mark.parametrize("fn", ["svd", "svd_jacobian"])
+def test_forward_mode_inside_compile(A, gen, transform, fn):
+    """Forward mode inside a compiled function: with fullgraph it is refused with a message
+    that says so (the compiled operators have no forward derivative: the tangents used to come
+    out zero); without, Dynamo runs the function eagerly and the answer is eager's."""
+    T = torch.randn(A.shape, generator=gen, dtype=A.dtype)
+    g = (lambda B: torch_svdjac.svd(B).S) if fn == "svd" else (lambda B: torch_svdjac.svd_jacobian(B).dS)
+    if transform == "jvp":
+        f = lambda A: torch.func.jvp(g, (A,), (T,))[1]
+    else:
+        f = lambda A: torch.func.jacfwd(g)(A)
+    want = f(A)
+    assert float(want.abs().max()) > 0.1  # a zero tangent would fail the comparison below
+    torch._dynamo.reset()
+    torch.testing.assert_close(torch.compile(f, backend="eager")(A), want, atol=1e-12, rtol=0)
+    torch._dynamo.reset()
+    with pytest.raises(Exception, match=f"{fn}\\(\\): forward-mode differentiation"):
+        torch.compile(f, backend="eager", fullgraph=True)(A)

@@ -458,10 +458,23 @@ def test_reverse_and_second_order_through_svd_jacobian(gen):
 
 
 @pytest.mark.filterwarnings("ignore:Dynamo does not know how to trace the builtin")  # the graph break
-def test_compiles_with_a_graph_break():
-    """Under torch.compile (without fullgraph: its routing check breaks the graph)
-    svd_jacobian gives the eager answer (README)."""
-    A = torch.randn(4, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
-    f = lambda A: torch_svdjac.svd_jacobian(A).dU.sum()
+@pytest.mark.parametrize("backend", ["eager", "aot_eager"])
+def test_compiles_fullgraph(backend, monkeypatch):
+    """svd_jacobian compiles without graph breaks and gives the eager answer: from the kernels
+    when nothing requires grad, and differentiably (the reference formulas, reverse mode)
+    when A does."""
+    gen = torch.Generator().manual_seed(3)
+    A = torch.randn(5, 4, dtype=torch.float64, generator=gen)
+    W = torch.randn(5, 4, 5, 4, dtype=torch.float64, generator=gen)
+    f = lambda A: (torch_svdjac.svd_jacobian(A).dU * W).sum() + torch_svdjac.svd_jacobian(A).dS.pow(2).sum()
     torch._dynamo.reset()
-    torch.testing.assert_close(torch.compile(f, backend="eager")(A), f(A), atol=0, rtol=0)
+    calls = []
+    fused = torch_svdjac.jacobian._ops.svd_with_jacobian
+    monkeypatch.setattr(torch_svdjac.jacobian._ops, "svd_with_jacobian", lambda *a: calls.append(1) or fused(*a))
+    compiled = torch.compile(f, backend=backend, fullgraph=True)
+    torch.testing.assert_close(compiled(A), f(A), atol=1e-12, rtol=0)
+    assert calls  # the kernels served the compiled call
+    x, y = A.clone().requires_grad_(), A.clone().requires_grad_()
+    gx, = torch.autograd.grad(compiled(x), x)
+    gy, = torch.autograd.grad(f(y), y)
+    torch.testing.assert_close(gx, gy, atol=1e-10, rtol=0)

@@ -64,6 +64,19 @@ def _refuse_forward_over_forward() -> None:
         )
 
 
+def _refuse_forward_mode_when_compiling(op: str) -> None:
+    """Under torch.compile, refuses forward-mode AD (a torch.func jvp/jacfwd/hessian or a
+    forward-AD dual level, which Dynamo traces as ``forward_ad._current_level``): Dynamo
+    refuses an autograd.Function with a jvp rule, and the traced operators have no forward
+    derivative, so the tangents would silently come out zero (measured with torch 2.15)."""
+    if getattr(forward_ad, "_current_level", -1) >= 0:
+        raise NotImplementedError(
+            f"{op}(): forward-mode differentiation (torch.func.jvp, jacfwd, hessian or forward_ad) inside "
+            "torch.compile is not supported: the compiled operators have no forward derivative. Apply the "
+            "transform outside the compiled function, or use reverse mode (torch.func.jacrev, .backward())."
+        )
+
+
 def _use_kernels(*tensors: Optional[Tensor]) -> bool:
     """True when the C++ kernels may serve: CPU tensors whose result is not differentiated
     again. ``torch.is_grad_enabled()`` inside backward means create_graph=True; then, and

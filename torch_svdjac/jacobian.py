@@ -12,7 +12,7 @@ from torch._C._functorch import get_interpreter_stack
 
 from . import _ops, reference
 from ._align import align_svd
-from .autograd import _nothing_differentiates_primals, _use_kernels
+from .autograd import _nothing_differentiates_primals, _refuse_forward_mode_when_compiling, _use_kernels
 from .linalg import _REAL_DTYPES, _as_float, _as_op, _check_matrix, _check_tol, svd
 
 __all__ = ["DEFAULT_MAX_BYTES", "SVDJacobian", "finite_difference_jacobian", "svd_jacobian"]
@@ -102,9 +102,10 @@ def svd_jacobian(
         and A.ndim >= 2
         and A.layout is torch.strided
         and not (A.requires_grad and torch.is_grad_enabled())
+        and not torch.compiler.is_compiling()  # Dynamo cannot trace the next check
         # No torch.func transform. (Today's torch.func.jvp also opens a forward-AD level, which
         # the next check refuses, and grad makes A require grad: this guards against that
-        # changing. Dynamo cannot trace it and breaks the graph here.)
+        # changing.)
         and get_interpreter_stack() is None
         and getattr(forward_ad, "_current_level", 0) < 0  # no forward-AD dual level
     ):
@@ -133,7 +134,15 @@ def svd_jacobian(
             "vector-Jacobian / Jacobian-vector products through torch_svdjac.svd (O(N³) each)."
         )
     with _as_op("svd_jacobian"):
-        if _use_kernels(A) and _nothing_differentiates_primals():
+        if torch.compiler.is_compiling():
+            # Traced by Dynamo, which cannot trace the interpreter checks of _use_kernels. Only
+            # reverse mode can differentiate the result here (a torch.func grad transform in
+            # the compiled function makes A require grad), so requires_grad decides.
+            _refuse_forward_mode_when_compiling("svd_jacobian")
+            kernels = A.is_cpu and not (A.requires_grad and torch.is_grad_enabled())
+        else:
+            kernels = _use_kernels(A) and _nothing_differentiates_primals()
+        if kernels:
             # Nothing will differentiate the result: skip the autograd.Function around the SVD.
             return SVDJacobian._make(_ops.svd_with_jacobian(A, tol))
         U, S, Vh = svd(A, degenerate_tol=tol)

@@ -8,7 +8,14 @@ from typing import NamedTuple, Optional
 import torch
 from torch import Tensor
 
-from .autograd import SVDFunction, SVDFunctionCompiled, SVDFunctionEager, _forward, _plain_eager
+from .autograd import (
+    SVDFunction,
+    SVDFunctionCompiled,
+    SVDFunctionEager,
+    _forward,
+    _plain_eager,
+    _refuse_forward_mode_when_compiling,
+)
 
 __all__ = ["SVDResult", "svd", "svdvals"]
 
@@ -134,8 +141,11 @@ def svd(A: Tensor, full_matrices: bool = False, *, degenerate_tol: Optional[floa
         if not (A.requires_grad and torch.is_grad_enabled()):
             return SVDResult(*_forward(A, bool(full_matrices)))  # nothing will differentiate it
         return SVDResult(*SVDFunctionEager.apply(A, bool(full_matrices), tol))
-    fn = SVDFunctionCompiled if torch.compiler.is_compiling() else SVDFunction
-    U, S, Vh = fn.apply(A, bool(full_matrices), tol)
+    if torch.compiler.is_compiling():
+        _refuse_forward_mode_when_compiling("svd")
+        U, S, Vh = SVDFunctionCompiled.apply(A, bool(full_matrices), tol)
+    else:
+        U, S, Vh = SVDFunction.apply(A, bool(full_matrices), tol)
     return SVDResult(U, S, Vh)
 
 
