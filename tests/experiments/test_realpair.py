@@ -58,6 +58,5 @@ def test_covariances_positive_definite(result, key):
     ev = torch.linalg.eigvalsh(a["cov_F"]).tolist()  # PSD of rank 7: the scale and det gauges
     assert ev[0] > -1e-12 * ev[-1] and ev[1] < 1e-6 * ev[-1] and ev[2] > 1e-12 * ev[-1]
     assert float((a["cov_t"] @ a["t"]).norm()) < 1e-8 * float(a["cov_t"].norm())  # t in the null space of cov_t
-    assert a["consistency"] < 1e-6  # the joint covariance (relative_pose) has motion_with_covariance's blocks
     for d, p in ((a["d_R"], a["p_R"]), (a["d_t"], a["p_t"]), (a["d_joint"], a["p_joint"]), (a["e1"]["d"], a["e1"]["p"])):
         assert math.isfinite(d) and d >= 0 and 0.0 <= p <= 1.0

@@ -1,5 +1,6 @@
 """Essential matrix and relative pose with covariances (paper §3.3): exactness, finite
-gradients at exact essential matrices, Monte-Carlo coverage of t (sphere) and R (rotation vector)."""
+gradients at exact essential matrices, Monte-Carlo coverage of t (sphere), R (rotation vector)
+and (ω, t) jointly."""
 import pytest
 import torch
 
@@ -11,12 +12,13 @@ from torch_svdjac.geometry import (
     fundamental_with_covariance,
     make_scene,
     motion_with_covariance,
+    pose_covariance,
     relative_pose,
     rotation_vector,
     rotation_vector_covariance,
 )
 from torch_svdjac.geometry import pose as pose_module
-from torch_svdjac.uncertainty import coverage
+from torch_svdjac.uncertainty import covariance_of, coverage
 from helpers import torch_svd
 
 
@@ -109,6 +111,7 @@ def test_motion_is_relative_pose_with_its_propagated_covariance():
         C = J @ cov_E[b] @ J.T
         torch.testing.assert_close(pose.cov_R[b], C[:9, :9], atol=1e-12, rtol=1e-9)
         torch.testing.assert_close(pose.cov_t[b], C[9:, 9:], atol=1e-12, rtol=1e-9)
+        torch.testing.assert_close(pose.cov_Rt[b], C[:9, 9:], atol=1e-12, rtol=1e-9)
 
 
 def monte_carlo_pose(s, sigma, n, seed):
@@ -134,6 +137,71 @@ def test_pose_covariance_monte_carlo(sigma):
     ratio_R = float(cov_w.trace() / torch.cov(omega.T).trace())
     assert 0.65 <= frac_t <= 0.85 and 1 / 1.5 <= ratio_t <= 1.5, (frac_t, ratio_t)
     assert 0.65 <= frac_R <= 0.85 and 1 / 1.5 <= ratio_R <= 1.5, (frac_R, ratio_R)
+
+
+SIDEWAYS = torch.tensor([1.0, 0.0, 0.3], dtype=torch.float64)  # mostly sideways: R and t strongly correlated
+
+
+def test_pose_covariance_is_the_covariance_of_omega_and_t():
+    """pose_covariance equals Λ_E propagated by jacrev through the whole pipeline E -> (ω, t),
+    ω = rotation_vector(R(E), R̂) (cheirality included), and its diagonal blocks are
+    rotation_vector_covariance and cov_t; batch of two scenes."""
+    gen = torch.Generator().manual_seed(5)
+    poses, refs = [], []
+    for seed, t in ((4, None), (3, SIDEWAYS)):
+        s = scene(seed, t=t)
+        p1, p2 = add_noise(s.points1, 0.5, generator=gen), add_noise(s.points2, 0.5, generator=gen)
+        E, cov_E, pose = estimate(s, p1, p2, sigma=0.5)
+
+        def omega_t(e, p1=p1, p2=p2, s=s, R_hat=pose.R[0]):
+            R, t = relative_pose(e[None], p1[None], p2[None], s.K1, s.K2)
+            return torch.cat([rotation_vector(R[0], R_hat), t[0]])
+
+        poses.append(pose), refs.append(covariance_of(omega_t, E[0], cov_E[0])[1])
+    pose = pose_module.RelativePose(*(torch.cat(x) for x in zip(*poses)))
+    got = pose_covariance(pose)
+    assert got.shape == (2, 6, 6)
+    for b, ref in enumerate(refs):
+        assert bool(torch.isfinite(ref).all())
+        torch.testing.assert_close(got[b], ref, atol=1e-12 * float(ref.norm()), rtol=0)
+    torch.testing.assert_close(got[:, :3, :3], rotation_vector_covariance(pose.R, pose.cov_R), atol=1e-15, rtol=1e-12)
+    torch.testing.assert_close(got[:, 3:, 3:], pose.cov_t, atol=1e-15, rtol=1e-12)
+    assert int(torch.linalg.matrix_rank(got, rtol=1e-9).min()) == 5 == int(torch.linalg.matrix_rank(got, rtol=1e-9).max())
+
+
+@pytest.mark.parametrize("sigma", [0.5, 1.0])
+def test_joint_pose_covariance_monte_carlo(sigma):
+    """(ω, t) jointly (5 dof) for sideways motion: 75 % ellipse coverage, trace ratio, and the
+    Monte-Carlo correlations of ω with t, which are large here, match pose_covariance's (a zero
+    cross block would miss them by ~0.5)."""
+    s = scene(3, t=SIDEWAYS)
+    _, _, pose = estimate(s, s.points1, s.points2, sigma=sigma)
+    Rs, ts = monte_carlo_pose(s, sigma, 400, seed=int(10 * sigma))
+    x = torch.cat([rotation_vector(Rs, pose.R[0]), ts], -1)
+    cov = pose_covariance(pose)[0]
+    frac = coverage(x, x.mean(0), cov, 0.75, rank=5)
+    ratio = float(cov.trace() / torch.cov(x.T).trace())
+    std = cov.diagonal().sqrt()
+    corr = (cov / std[:, None] / std[None])[:3, 3:]
+    corr_mc = torch.corrcoef(x.T)[:3, 3:]
+    assert 0.65 <= frac <= 0.85 and 1 / 1.5 <= ratio <= 1.5, (frac, ratio)
+    assert float(corr.abs().max()) > 0.3, corr  # the cross block matters in this scene
+    assert float((corr - corr_mc).abs().max()) < 0.15, (corr, corr_mc)
+
+
+def test_pose_covariance_bad_input():
+    s = scene(0)
+    _, _, pose = estimate(s, s.points1, s.points2)
+    with pytest.raises(ValueError, match="argument 'pose.cov_Rt' must have shape"):
+        pose_covariance(pose._replace(cov_Rt=pose.cov_Rt.mT))
+    with pytest.raises(ValueError, match="argument 'pose.cov_R' must have shape"):
+        pose_covariance(pose._replace(cov_R=pose.cov_R[0]))
+    with pytest.raises(ValueError, match="argument 'pose.cov_t' must have shape"):
+        pose_covariance(pose._replace(cov_t=pose.cov_t.expand(2, 3, 3)))
+    with pytest.raises(ValueError, match="argument 'pose.R' must have shape"):
+        pose_covariance(pose._replace(R=pose.R[0]))
+    with pytest.raises(TypeError, match="argument 'pose' must be a RelativePose"):
+        pose_covariance(tuple(pose))
 
 
 def test_rotation_vector_round_trip_and_covariance(gen):

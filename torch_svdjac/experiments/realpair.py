@@ -23,12 +23,12 @@ import torch
 from torch import Tensor
 
 from ..geometry import (epipoles_on_sphere_with_covariance, essential_from_fundamental_with_covariance, fundamental_8point,
-                        fundamental_with_covariance, motion_with_covariance, relative_pose, rotation_vector,
+                        fundamental_with_covariance, motion_with_covariance, pose_covariance, relative_pose, rotation_vector,
                         rotation_vector_covariance)
 from ..geometry.epipolar import _sampson_distances
 from ..geometry.scenes import intrinsics as _K, skew
 from ..linalg import svd
-from ..uncertainty import chi2_radius, covariance_of, coverage, mahalanobis
+from ..uncertainty import chi2_radius, coverage, mahalanobis
 from .epipoles import _ellipse
 from ._io import pyplot
 
@@ -111,12 +111,7 @@ def _analyse(F: Tensor, cov_F: Tensor, P1: Tensor, P2: Tensor, K1: Tensor, K2: T
     pose = motion_with_covariance(E, cov_E, P1[None], P2[None], K1, K2)
     R, t, cov_t = pose.R[0], pose.t[0], pose.cov_t[0]
     cov_w = rotation_vector_covariance(pose.R, pose.cov_R)[0]
-
-    def omega_t(e):  # the R–t cross-covariance (large for sideways motion): Λ_E through relative_pose
-        Rb, tb = relative_pose(e.reshape(1, 3, 3), P1[None], P2[None], K1, K2)
-        return torch.cat([rotation_vector(Rb[0], R), tb[0]])
-
-    _, cov_joint = covariance_of(omega_t, E[0], cov_E[0])
+    cov_joint = pose_covariance(pose)[0]  # of (ω, t), with the R–t cross-covariance (large for sideways motion)
     eye, zero = torch.eye(3, dtype=R.dtype), R.new_zeros(3)
     w_true = rotation_vector(eye, R)  # R_true = I = exp([w_true]ₓ) R̂
     out = {
@@ -124,8 +119,6 @@ def _analyse(F: Tensor, cov_F: Tensor, P1: Tensor, P2: Tensor, K1: Tensor, K2: T
         "cov_joint": cov_joint, "omega": rotation_vector(R, eye), "rotation_deg": math.degrees(float(w_true.norm())),
         "omega_std_deg": [math.degrees(v) for v in cov_w.diagonal().sqrt().tolist()],
         "t_angle_deg": _angle_deg(t, -X), "t_std_deg": _std_deg(cov_t, 2),
-        "consistency": max(float((cov_joint[:3, :3] - cov_w).abs().max() / cov_w.abs().max()),
-                           float((cov_joint[3:, 3:] - cov_t).abs().max() / cov_t.abs().max())),
         "rms_F": _rms(_sampson_distances(F[0], P1, P2)),
         "rms_pose": _rms(_sampson_distances(K2.inverse().T @ skew(t) @ R @ K1.inverse(), P1, P2)),
     }
@@ -293,8 +286,8 @@ def report(result: Dict) -> str:
         "**Ground truth** (camera 2 = [R | t], to the right of camera 1): R = I, t ∝ (−1, 0, 0), both epipoles ∝ (1, 0, 0) "
         "(at infinity). Its offset is taken in each estimate's tangent space — the rotation vector ω of R_true = "
         "exp([ω]ₓ) R̂, the unit sphere for t and the epipoles — and jointly for (R, t) with the R–t cross-covariance "
-        "(Λ_E through `relative_pose`). d: Mahalanobis distance; p = P(χ² > d²); the 75 % region is "
-        f"d ≤ {k[2]:.3f} / {k[3]:.3f} / {k[5]:.3f} for 2 / 3 / 5 dof.",
+        "(`pose_covariance`: Λ_E through the chosen pose candidate). d: Mahalanobis distance; p = P(χ² > d²); the "
+        f"75 % region is d ≤ {k[2]:.3f} / {k[3]:.3f} / {k[5]:.3f} for 2 / 3 / 5 dof.",
         "",
         "| quantity | " + " | ".join(ESTIMATORS.values()) + " |",
         "|---|" + "---|" * len(ESTIMATORS),

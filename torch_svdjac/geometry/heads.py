@@ -7,8 +7,8 @@ Example:
     >>> s = make_scene(n_points=16)
     >>> head = RelativePoseCovarianceHead(s.K1, s.K2, sigma=0.5)
     >>> pose = head(s.points1[None], s.points2[None])
-    >>> pose.R.shape, pose.cov_R.shape, pose.cov_t.shape
-    (torch.Size([1, 3, 3]), torch.Size([1, 9, 9]), torch.Size([1, 3, 3]))
+    >>> pose.R.shape, pose.cov_R.shape, pose.cov_t.shape, pose.cov_Rt.shape
+    (torch.Size([1, 3, 3]), torch.Size([1, 9, 9]), torch.Size([1, 3, 3]), torch.Size([1, 9, 3]))
 """
 from __future__ import annotations
 
@@ -65,8 +65,8 @@ class EpipoleCovarianceHead(nn.Module):
 
 
 class RelativePoseCovarianceHead(nn.Module):
-    """``(points1, points2, weights | None) ->`` :class:`RelativePose` ``(R, t, cov_R, cov_t)``
-    for cameras with intrinsics ``K1``, ``K2`` ``(3, 3)`` (registered as buffers); the module
+    """``(points1, points2, weights | None) ->`` :class:`RelativePose`
+    ``(R, t, cov_R, cov_t, cov_Rt)`` for cameras with intrinsics ``K1``, ``K2`` ``(3, 3)`` (registered as buffers); the module
     docstring has an example."""
 
     def __init__(self, K1: Tensor, K2: Tensor, sigma: float = 1.0):

@@ -21,6 +21,7 @@ __all__ = [
     "RelativePose",
     "essential_from_fundamental_with_covariance",
     "motion_with_covariance",
+    "pose_covariance",
     "relative_pose",
     "rotation_vector",
     "rotation_vector_covariance",
@@ -28,13 +29,16 @@ __all__ = [
 
 
 class RelativePose(NamedTuple):
-    """``R (B, 3, 3)``, unit ``t (B, 3)`` (camera 2 = [R | t]) and covariances of the row-major
-    ``vec(R)`` ``(B, 9, 9)`` and of ``t`` ``(B, 3, 3)`` (rank 2: t lives on the unit sphere)."""
+    """``R (B, 3, 3)``, unit ``t (B, 3)`` (camera 2 = [R | t]), the covariances of the row-major
+    ``vec(R)`` ``(B, 9, 9)`` and of ``t`` ``(B, 3, 3)`` (rank 2: t lives on the unit sphere), and
+    their cross-covariance ``Cov(vec R, t)`` ``(B, 9, 3)`` (large for sideways motion);
+    :func:`pose_covariance` assembles them in the tangent coordinates ``(ω, t)``."""
 
     R: Tensor
     t: Tensor
     cov_R: Tensor
     cov_t: Tensor
+    cov_Rt: Tensor
 
 
 def _essential(Fflat: Tensor, K1: Tensor, K2: Tensor) -> Tensor:
@@ -207,7 +211,7 @@ def motion_with_covariance(E: Tensor, cov_E: Tensor, points1: Tensor, points2: T
         K1, K2: ``(B, 3, 3)`` or ``(3, 3)``.
 
     Returns:
-        :class:`RelativePose` ``(R, t, cov_R, cov_t)``.
+        :class:`RelativePose` ``(R, t, cov_R, cov_t, cov_Rt)``.
 
     Example:
         >>> from torch_svdjac.geometry import make_scene, fundamental_with_covariance
@@ -229,7 +233,7 @@ def motion_with_covariance(E: Tensor, cov_E: Tensor, points1: Tensor, points2: T
     y = candidates[rows, idx]
     J = J[rows, idx]  # (B, 12, 9)
     C = J @ cov_E @ J.mT
-    return RelativePose(y[:, :9].reshape(-1, 3, 3), y[:, 9:], C[:, :9, :9], C[:, 9:, 9:])
+    return RelativePose(y[:, :9].reshape(-1, 3, 3), y[:, 9:], C[:, :9, :9], C[:, 9:, 9:], C[:, :9, 9:])
 
 
 def _vee(M: Tensor) -> Tensor:
@@ -276,6 +280,43 @@ def rotation_vector_covariance(R: Tensor, cov_R: Tensor) -> Tensor:
             f"rotation_vector_covariance(): arguments 'R' and 'cov_R' must have shapes (B, 3, 3) and (B, 9, 9), "
             f"got {tuple(R.shape)} and {tuple(cov_R.shape)}"
         )
-    basis = torch.eye(9, dtype=R.dtype, device=R.device).reshape(9, 3, 3)
-    L = _vee(basis.unsqueeze(0) @ R.mT.unsqueeze(1)).mT  # (B, 3, 9): one column per entry of R
+    L = _rotation_vector_map(R)
     return L @ cov_R @ L.mT
+
+
+def _rotation_vector_map(R: Tensor) -> Tensor:
+    """``L (B, 3, 9)`` with ``ω = L vec(δR) = vee(δR Rᵀ)`` for ``R (B, 3, 3)``: one column per
+    entry of the row-major ``vec(R)``."""
+    basis = torch.eye(9, dtype=R.dtype, device=R.device).reshape(9, 3, 3)
+    return _vee(basis.unsqueeze(0) @ R.mT.unsqueeze(1)).mT
+
+
+def pose_covariance(pose: RelativePose) -> Tensor:
+    r"""``Λ (B, 6, 6)``: the joint covariance of ``(ω, t)``, with ``ω`` the rotation vector of
+    ``R + δR = exp([ω]ₓ) R`` (the coordinates of :func:`rotation_vector_covariance`) and ``t`` the
+    unit translation, from ``pose.cov_R``, ``pose.cov_t`` and the cross-covariance ``pose.cov_Rt``.
+
+    ``Λ = G C Gᵀ`` with ``G = blockdiag(L, I₃)``, ``L vec(δR) = vee(δR Rᵀ)`` and ``C`` the
+    ``12×12`` covariance of ``(vec R, t)``. Rank 5: ``t`` lives on the unit sphere.
+
+    Example:
+        >>> from torch_svdjac.geometry import make_scene, RelativePoseCovarianceHead
+        >>> s = make_scene(n_points=20)
+        >>> cov = pose_covariance(RelativePoseCovarianceHead(s.K1, s.K2, sigma=0.5)(s.points1[None], s.points2[None]))
+        >>> cov.shape, int(torch.linalg.matrix_rank(cov[0], rtol=1e-9))
+        (torch.Size([1, 6, 6]), 5)
+    """
+    if not isinstance(pose, RelativePose):
+        raise TypeError(f"pose_covariance(): argument 'pose' must be a RelativePose, got {type(pose).__name__}")
+    R, cov_R, cov_t, cov_Rt = pose.R, pose.cov_R, pose.cov_t, pose.cov_Rt
+    if R.dim() != 3 or R.shape[-2:] != (3, 3):
+        raise ValueError(f"pose_covariance(): argument 'pose.R' must have shape (B, 3, 3), got {tuple(R.shape)}")
+    B = R.shape[0]
+    for name, x, shape in (("cov_R", cov_R, (B, 9, 9)), ("cov_t", cov_t, (B, 3, 3)), ("cov_Rt", cov_Rt, (B, 9, 3))):
+        if x.shape != shape:
+            raise ValueError(f"pose_covariance(): argument 'pose.{name}' must have shape {shape} with B = {B}, got {tuple(x.shape)}")
+    C = torch.cat([torch.cat([cov_R, cov_Rt], -1), torch.cat([cov_Rt.mT, cov_t], -1)], -2)  # (B, 12, 12)
+    G = torch.zeros(B, 6, 12, dtype=R.dtype, device=R.device)
+    G[:, :3, :9] = _rotation_vector_map(R)
+    G[:, 3:, 9:] = torch.eye(3, dtype=R.dtype, device=R.device)
+    return G @ C @ G.mT
