@@ -100,6 +100,42 @@ def test_fused_op_equals_svd_then_jacobian(gen, threads, shape):
         assert a.shape == b.shape and torch.equal(a, b)
 
 
+def test_every_entry_is_written(kernel_path):
+    """Outputs start from torch.empty: with glibc's MALLOC_PERTURB_ every new allocation holds
+    garbage (-5.3e303) instead of the zeros of fresh pages, so an entry a kernel skips (or a
+    pre-written zero it fails to overwrite) shows up against the reference. Fused and separate
+    ops, one matrix split by whole k's or by pieces, batches, the small kernels, 1 and 2 threads."""
+    code = (
+        "import torch, torch_svdjac\n"
+        "from torch_svdjac import reference\n"
+        "assert float(torch.empty(4096, dtype=torch.float64)[0]) < -1e300  # the perturbation is active\n"
+        "g = torch.Generator().manual_seed(0)\n"
+        "worst = 0.0\n"
+        "for threads in (1, 2):\n"
+        "    torch.set_num_threads(threads)\n"
+        "    for shape in [(32, 32), (40, 7), (7, 40), (33, 17), (3, 9, 6), (50, 3, 3), (20, 2, 2), (6, 4, 4)]:\n"
+        "        A = torch.randn(shape, generator=g, dtype=torch.float64)\n"
+        "        fused = torch.ops.svdjac.svd_with_jacobian(A, None)\n"
+        "        U, S, Vh = torch.ops.svdjac.svd(A, False)\n"
+        "        R = reference.svd_jacobian(U, S, Vh, None)\n"
+        "        for ours, ref in zip((*fused[3:], *torch.ops.svdjac.svd_jacobian(U, S, Vh, None)), (*R, *R)):\n"
+        "            worst = max(worst, float((ours - ref).abs().max()) / 1e-10)\n"
+        "        gU, gS, gVh, dA = (torch.randn(t.shape, generator=g, dtype=A.dtype) for t in (U, S, Vh, A))\n"
+        "        ours = [torch.ops.svdjac.svd_backward(gU, gS, gVh, U, S, Vh, False, None),\n"
+        "                *torch.ops.svdjac.svd_jvp(dA, U, S, Vh, False, None)]\n"
+        "        refs = [reference.svd_backward(gU, gS, gVh, U, S, Vh, False, None), *reference.svd_jvp(dA, U, S, Vh, False, None)]\n"
+        "        for a, b in zip(ours, refs):\n"
+        "            worst = max(worst, float((a - b).abs().max()) / 1e-10)\n"
+        "print(worst)\n"
+    )
+    env = dict(os.environ, MALLOC_PERTURB_="1", SVDJAC_PATH=kernel_path)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    if out.returncode != 0 and "the perturbation is active" in out.stderr:
+        pytest.skip("this C library ignores MALLOC_PERTURB_ (glibc only): fresh allocations are not garbage")
+    assert out.returncode == 0, out.stderr
+    assert float(out.stdout.strip().splitlines()[-1]) <= 1.0
+
+
 def test_fused_op_refuses_non_finite_one_matrix():
     """The error raised on LAPACK's thread inside the fused op's parallel region reaches the
     caller as the usual ValueError."""
