@@ -409,6 +409,10 @@ def _routing_cases():
         ("subclass", lambda probe: probe(A.as_subclass(Subclass)), True, True),
         ("meta", lambda probe: probe(torch.empty(3, 3, device="meta", dtype=torch.float64)), False, False),
         ("vmap", lambda probe: torch.func.vmap(lambda x: probe(x) or x)(A.unsqueeze(0)), True, True),
+        # reverse mode outside vmap records on the tensor a BatchedTensor wraps, which requires grad
+        ("vmap_requires_grad", lambda probe: torch.func.vmap(lambda x: probe(x) or x)(A[None].clone().requires_grad_()), False, False),
+        ("vmap_of_vmap_requires_grad",
+         lambda probe: torch.func.vmap(torch.func.vmap(lambda x: probe(x) or x))(A[None, None].clone().requires_grad_()), False, False),
         ("func_grad", lambda probe: torch.func.grad(lambda x: (probe(x) or x).sum())(A), False, False),
         ("jvp", lambda probe: torch.func.jvp(lambda x: probe(x) or x, (A,), (A,)), True, False),
         ("jvp_of_vmap", lambda probe: torch.func.jvp(torch.func.vmap(lambda x: probe(x) or x), (A[None],), (A[None],)), False, False),
@@ -420,6 +424,23 @@ def _routing_cases():
 
 _CASES = _routing_cases()
 _IDS = [c[0] for c in _CASES]
+
+
+def test_reverse_mode_through_vmap_of_svd_jacobian(gen):
+    """Gradients of a loss of vmap(svd_jacobian) reach the input and a closed-over parameter,
+    and equal those of the batched call (they were lost: the vmap level hid requires_grad)."""
+    B = torch.randn(3, 4, 4, generator=gen, dtype=torch.float64)
+    W = torch.randn(4, 4, generator=gen, dtype=torch.float64)
+    C = torch.randn(3, 4, 4, 4, generator=gen, dtype=torch.float64)
+    grads = []
+    for batched in (False, True):
+        x, w = B.clone().requires_grad_(), W.clone().requires_grad_()
+        f = lambda a: torch_svdjac.svd_jacobian(a @ w).dS
+        dS = f(x) if batched else torch.func.vmap(f)(x)
+        grads.append(torch.autograd.grad((dS * C).sum(), (x, w)))
+    for a, b in zip(*grads):
+        assert float(b.abs().max()) > 0.1
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
 
 
 @pytest.mark.parametrize("name, call, rules, primal", _CASES, ids=_IDS)
@@ -451,7 +472,8 @@ def test_svd_jacobian_routing(name, call, rules, primal, monkeypatch):
 
     call(probe)
     assert bool(calls) == primal
-    transformed = ("meta", "vmap", "func_grad", "jvp", "jvp_of_vmap", "vmap_of_jvp")
+    transformed = ("meta", "vmap", "vmap_requires_grad", "vmap_of_vmap_requires_grad", "func_grad", "jvp", "jvp_of_vmap",
+                   "vmap_of_jvp")
     assert checked == ([] if name in transformed else [name])
 
 

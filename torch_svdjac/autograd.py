@@ -14,7 +14,13 @@ from typing import Optional
 import torch
 import torch.autograd.forward_ad as forward_ad
 from torch import Tensor
-from torch._C._functorch import TransformType, get_interpreter_stack, is_legacy_batchedtensor
+from torch._C._functorch import (
+    TransformType,
+    get_interpreter_stack,
+    get_unwrapped,
+    is_functorch_wrapped_tensor,
+    is_legacy_batchedtensor,
+)
 from torch._functorch.pyfunctorch import retrieve_all_functorch_interpreters
 
 from . import _ops, reference
@@ -83,17 +89,27 @@ def _use_kernels(*tensors: Optional[Tensor]) -> bool:
     under transforms that differentiate the result, or for a dual tensor of
     ``torch.autograd.forward_ad``, the reference path serves."""
     grad = torch.is_grad_enabled()
+    transforms = get_interpreter_stack() is not None
     # A forward-AD level of its own (torch.func's jvp also opens one; its interpreters decide).
-    dual_level = getattr(forward_ad, "_current_level", 0) >= 0 and get_interpreter_stack() is None
-    tracked = False
+    dual_level = getattr(forward_ad, "_current_level", 0) >= 0 and not transforms
     for t in tensors:
         if t is not None:
             if t.device.type != "cpu":
                 return False
-            tracked = tracked or (grad and t.requires_grad)
+            if grad and (t.requires_grad or (transforms and _unwrapped_requires_grad(t))):
+                return False
             if dual_level and (is_legacy_batchedtensor(t) or forward_ad.unpack_dual(t).tangent is not None):
                 return False  # (legacy-vmap tensors, e.g. gradcheck's batched checks, cannot be unpacked)
-    return _transforms_allow_kernels() and not tracked
+    return _transforms_allow_kernels()
+
+
+def _unwrapped_requires_grad(t: Tensor) -> bool:
+    """Whether the tensor beneath torch.func's wrappers requires grad: a vmap level's
+    BatchedTensor says False while reverse mode outside the transform records the ops on the
+    tensor it wraps (grad levels are refused by _transforms_allow_kernels)."""
+    while is_functorch_wrapped_tensor(t):
+        t = get_unwrapped(t)
+    return t.requires_grad
 
 
 def _nothing_differentiates_primals() -> bool:
