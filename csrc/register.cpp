@@ -26,6 +26,9 @@ TORCH_LIBRARY(svdjac, m) {
   m.def("_set_path(int path) -> ()", [](int64_t path) { svdjac::set_path(path); });
   m.def("_get_path() -> int", []() { return svdjac::get_path(); });
   m.def("svd_jacobian(Tensor U, Tensor S, Tensor Vh, float? tol) -> (Tensor dU, Tensor dS, Tensor dVh)");
+  // svd with the degeneracy tolerance of its derivative in the schema, so that its reverse mode
+  // can be registered on the operator itself (torch_svdjac/autograd.py): what torch.compile runs.
+  m.def("svd_differentiable(Tensor A, bool full_matrices, float? tol) -> (Tensor U, Tensor S, Tensor Vh)");
   m.def(
       "svd_with_jacobian(Tensor A, float? tol) "
       "-> (Tensor U, Tensor S, Tensor Vh, Tensor dU, Tensor dS, Tensor dVh)");
@@ -33,6 +36,9 @@ TORCH_LIBRARY(svdjac, m) {
 
 TORCH_LIBRARY_IMPL(svdjac, CPU, m) {
   m.impl("svd", &svdjac::svd);
+  m.impl("svd_differentiable", [](const at::Tensor& A, bool full_matrices, std::optional<double>) {
+    return svdjac::svd(A, full_matrices);
+  });
   m.impl("svd_backward", &svdjac::svd_backward);
   m.impl("svd_jvp", &svdjac::svd_jvp);
   m.impl("svd_jacobian", &svdjac::svd_jacobian);

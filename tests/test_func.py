@@ -130,3 +130,24 @@ def test_forward_mode_inside_compile(A, gen, transform, fn):
     torch._dynamo.reset()
     with pytest.raises(Exception, match=f"{fn}\\(\\): forward-mode differentiation"):
         torch.compile(f, backend="eager", fullgraph=True)(A)
+
+
+@pytest.mark.parametrize("backend", ["eager", "aot_eager"])
+def test_compiled_reverse_mode_through_vmap(gen, backend):
+    """Gradients through vmap inside a compiled function: Dynamo inlines the Function's forward
+    there and drops its backward, so the operator carries reverse mode itself (x.grad was None
+    before). Compared with eager, on the values and on a gauge-invariant subspace loss."""
+    B = torch.randn(3, 4, 4, generator=gen, dtype=torch.float64)
+
+    def loss(b):
+        U, S, Vh = torch.func.vmap(torch_svdjac.svd)(b)
+        return S.pow(3).sum() + (U[..., :2] @ U[..., :2].mT).sin().sum()
+
+    grads = []
+    for f in (loss, torch.compile(loss, backend=backend, fullgraph=True)):
+        torch._dynamo.reset()
+        x = B.clone().requires_grad_()
+        f(x).backward()
+        grads.append(x.grad)
+    assert grads[1] is not None and float(grads[0].abs().max()) > 0.1
+    torch.testing.assert_close(grads[1], grads[0], atol=1e-10, rtol=0)

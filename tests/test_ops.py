@@ -29,6 +29,7 @@ def cotangents(gen, U, S, Vh):
 def test_opcheck(gen, dtype):
     for A, full in sample_inputs(gen, dtype):
         torch.library.opcheck(ops.svd.default, (A, full))
+        torch.library.opcheck(ops.svd_differentiable.default, (A.clone().requires_grad_(), full, None))
         U, S, Vh = ops.svd(A, full)
         gU, gS, gVh = cotangents(gen, U, S, Vh)
         for tol in (None, 1e-3):

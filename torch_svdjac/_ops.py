@@ -40,6 +40,13 @@ def svd(A: Tensor, full_matrices: bool) -> Tuple[Tensor, Tensor, Tensor]:
     return _ops.svd.default(A, full_matrices)
 
 
+def svd_differentiable(A: Tensor, full_matrices: bool, tol: Optional[float]) -> Tuple[Tensor, Tensor, Tensor]:
+    """:func:`svd` with reverse mode registered on the operator (``autograd.py``), ``tol`` being
+    its derivative's degeneracy tolerance: what ``torch.compile`` runs, so that gradients
+    survive where Dynamo inlines an ``autograd.Function``'s forward (under ``vmap``)."""
+    return _ops.svd_differentiable.default(A, full_matrices, tol)
+
+
 def svd_backward(
     gU: Optional[Tensor],
     gS: Optional[Tensor],
@@ -89,6 +96,11 @@ def _svd_fake(A, full_matrices):
     return A.new_empty(u), A.new_empty(s), A.new_empty(vh)
 
 
+@torch.library.register_fake("svdjac::svd_differentiable")
+def _svd_differentiable_fake(A, full_matrices, tol):
+    return _svd_fake(A, full_matrices)
+
+
 @torch.library.register_fake("svdjac::svd_backward")
 def _svd_backward_fake(gU, gS, gVh, U, S, Vh, full_matrices, tol):
     return U.new_empty((*U.shape[:-1], Vh.shape[-1]))
@@ -130,6 +142,11 @@ def _to_front(x: Optional[Tensor], bdim: Optional[int], size: int) -> Optional[T
 def _svd_vmap(info, in_dims, A, full_matrices):
     out = svd(_to_front(A, in_dims[0], info.batch_size), full_matrices)
     return out, (0, 0, 0)
+
+
+@torch.library.register_vmap("svdjac::svd_differentiable")
+def _svd_differentiable_vmap(info, in_dims, A, full_matrices, tol):
+    return svd_differentiable(_to_front(A, in_dims[0], info.batch_size), full_matrices, tol), (0, 0, 0)
 
 
 @torch.library.register_vmap("svdjac::svd_backward")

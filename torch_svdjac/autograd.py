@@ -207,15 +207,35 @@ class SVDFunctionEager(torch.autograd.Function):
         return _backward(gU, gS, gVh, U, S, Vh, ctx.full_matrices, ctx.tol), None, None
 
 
+def _svd_differentiable_setup_context(ctx, inputs, output):
+    _, ctx.full_matrices, ctx.tol = inputs
+    ctx.save_for_backward(*output)
+
+
+def _svd_differentiable_backward(ctx, gU, gS, gVh):
+    U, S, Vh = ctx.saved_tensors
+    return _backward(gU, gS, gVh, U, S, Vh, ctx.full_matrices, ctx.tol), None, None
+
+
+torch.library.register_autograd(
+    "svdjac::svd_differentiable", _svd_differentiable_backward, setup_context=_svd_differentiable_setup_context
+)
+
+
 class SVDFunctionCompiled(torch.autograd.Function):
     """Backward-only twin of :class:`SVDFunction`, used under ``torch.compile``.
 
     Dynamo does not trace a Function that defines ``jvp``; the same forward and
-    backward without it compile with ``fullgraph=True``.
+    backward without it compile with ``fullgraph=True``. Under ``vmap`` Dynamo inlines the
+    forward and drops this backward, so on the CPU the forward is the operator
+    ``svd_differentiable``, which carries the same reverse mode itself (gradients through
+    ``vmap`` inside a compiled function came out None or zero without it).
     """
 
     @staticmethod
     def forward(A: Tensor, full_matrices: bool, tol: Optional[float]):
+        if A.device.type == "cpu":
+            return _ops.svd_differentiable(A, full_matrices, tol)
         return _forward(A, full_matrices)
 
     @staticmethod
