@@ -111,7 +111,11 @@ void copy_matrices(const at::Tensor& src, scalar_t* dst) {
 }  // namespace
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> svd(const at::Tensor& A_in, bool full_matrices) {
-  check_matrix(A_in, "svd", "A");
+  return svd_named(A_in, full_matrices, "svd");
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> svd_named(const at::Tensor& A_in, bool full_matrices, const char* op) {
+  check_matrix(A_in, op, "A");
   const at::Tensor A = A_in.detach();
   const int64_t M = A.size(-2), N = A.size(-1), K = std::min(M, N);
   const at::IntArrayRef batch = A.sizes().slice(0, A.dim() - 2);
@@ -124,7 +128,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> svd(const at::Tensor& A_in, bool 
   auto refuse_non_finite = [&] {
     const at::Tensor bad = at::isfinite(Af).logical_not().flatten(1).any(1);
     const int64_t first = bad.nonzero().select(1, 0)[0].item<int64_t>();
-    TORCH_CHECK_VALUE(false, "svd(): argument 'A' contains non-finite values (NaN or Inf)",
+    TORCH_CHECK_VALUE(false, op, "(): argument 'A' contains non-finite values (NaN or Inf)",
                       batch.empty() ? std::string("")
                                     : " in the matrix at batch index " +
                                           batch_index_string(first, batch));
@@ -192,7 +196,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> svd(const at::Tensor& A_in, bool 
       });
     });
     if (!finite.load()) refuse_non_finite();
-    TORCH_CHECK(not_converged.load() == b, "svd(): LAPACK's divide-and-conquer SVD did not converge for argument 'A'",
+    TORCH_CHECK(not_converged.load() == b, op, "(): LAPACK's divide-and-conquer SVD did not converge for argument 'A'",
                 batch.empty() ? std::string("")
                               : " (the matrix at batch index " + batch_index_string(not_converged.load(), batch) + ")",
                 "; the input may be badly scaled or contain extreme values");

@@ -567,7 +567,7 @@ std::tuple<Tensor, Tensor, Tensor> svd_jacobian(const Tensor& U_in, const Tensor
 
 std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> svd_with_jacobian(const Tensor& A_in,
                                                                             std::optional<double> tol) {
-  check_matrix(A_in, "svd_with_jacobian", "A");
+  check_matrix(A_in, "svd_jacobian", "A");  // errors name the public function
   const Tensor A = A_in.detach();
   const int64_t M = A.size(-2), N = A.size(-1), K = std::min(M, N);
   const int64_t b = c10::multiply_integers(A.sizes().begin(), A.sizes().end() - 2);
@@ -581,7 +581,7 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> svd_with_jacobian(con
     at::parallel_for(0, threads, 1, [&](int64_t t0, int64_t t1) {
       for (int64_t t = t0; t < t1; ++t) {
         if (t == 0) {
-          std::tie(U, S, Vh) = svdjac::svd(A, false);
+          std::tie(U, S, Vh) = svdjac::svd_named(A, false, "svd_jacobian");
         } else {
           AT_DISPATCH_FLOATING_TYPES(A.scalar_type(), "svd_with_jacobian", [&] {
             pretouch(out.dU.data_ptr<scalar_t>(), out.dS.data_ptr<scalar_t>(), out.dVh.data_ptr<scalar_t>(), M,
@@ -591,7 +591,7 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> svd_with_jacobian(con
       }
     });
   } else {
-    std::tie(U, S, Vh) = svdjac::svd(A, false);
+    std::tie(U, S, Vh) = svdjac::svd_named(A, false, "svd_jacobian");
   }
   jacobian_into(flatten_batch(U, 2), flatten_batch(S, 1), flatten_batch(Vh, 2), tol, out);
   const auto [dU, dS, dVh] = out.shaped(A, 2);

@@ -136,6 +136,18 @@ def test_every_entry_is_written(kernel_path):
     assert float(out.stdout.strip().splitlines()[-1]) <= 1.0
 
 
+@pytest.mark.parametrize("shape", [(32, 32), (4, 3), (2, 3, 3)])
+def test_non_finite_named_compiled_too(shape):
+    """The fused operator's own errors name svd_jacobian (under torch.compile no Python
+    wrapper renames them; they named svd)."""
+    A = torch.ones(shape, dtype=torch.float64)
+    A[..., 1, 2] = math.inf
+    torch._dynamo.reset()
+    for f in (torch_svdjac.svd_jacobian, torch.compile(torch_svdjac.svd_jacobian, backend="eager", fullgraph=True)):
+        with pytest.raises(ValueError, match=r"^svd_jacobian\(\): argument 'A' contains non-finite values"):
+            f(A)
+
+
 def test_fused_op_refuses_non_finite_one_matrix():
     """The error raised on LAPACK's thread inside the fused op's parallel region reaches the
     caller as the usual ValueError."""
@@ -320,10 +332,19 @@ def test_naive_differences_fail_where_aligned_ones_do_not(gen):
 class TestInputs:
     def test_budget_refused_before_allocating(self):
         A = torch.zeros(128, 128, dtype=torch.float64)
-        with pytest.raises(ValueError, match=r"needs 4\.31 GB .*max_bytes = 2\.15 GB"):
+        with pytest.raises(ValueError, match=r"needs 4311744512 bytes \(4\.311744512 GB\) .*max_bytes = 2147483648 bytes \(2\.147483648 GB\)"):
             torch_svdjac.svd_jacobian(A)
-        with pytest.raises(ValueError, match="max_bytes"):
-            torch_svdjac.svd_jacobian(torch.zeros(4, 4), max_bytes=100)
+        # small sizes exactly (both sides used to round to the same 3 digits of GB)
+        with pytest.raises(ValueError, match=r"needs 2304 bytes \(dU 1024 bytes, dS 256 bytes, dVh 1024 bytes\), more than max_bytes = 2303 bytes"):
+            torch_svdjac.svd_jacobian(torch.zeros(4, 4), max_bytes=2303)
+
+    def test_budget_refused_under_dynamic_shapes(self):
+        """Under torch.compile with dynamic shapes the sizes are symbolic: the message still
+        states them (formatting them used to crash Dynamo)."""
+        torch._dynamo.reset()
+        f = torch.compile(torch_svdjac.svd_jacobian, backend="eager", dynamic=True)
+        with pytest.raises(ValueError, match=r"svd_jacobian\(\): .* needs 6912 bytes"):
+            f(torch.zeros(3, 4, 4), max_bytes=1000)
 
     def test_bad_arguments(self):
         with pytest.raises(TypeError, match="argument 'A'"):

@@ -37,8 +37,10 @@ class SVDJacobian(NamedTuple):
     dVh: Tensor
 
 
-def _gb(n: float) -> str:
-    return f"{n / 1e9:.3g} GB"
+def _size(n) -> str:
+    """A byte count for messages: exact, with GB for large ones; no format specifications,
+    which a symbolic size under torch.compile (dynamic shapes) refuses."""
+    return f"{n} bytes" + (f" ({n / 1e9} GB)" if n >= 10**6 else "")
 
 
 def jacobian_nbytes(shape, dtype: torch.dtype) -> int:
@@ -111,11 +113,7 @@ def svd_jacobian(
     ):
         M, N = A.shape[-2:]
         if A.numel() * min(M, N) * (M + 1 + N) * A.element_size() <= max_bytes:  # jacobian_nbytes
-            try:
-                return SVDJacobian._make(_ops.svd_with_jacobian(A, None))
-            except ValueError as error:
-                _as_op("svd_jacobian").__exit__(ValueError, error, None)  # raises it renamed, if it names svd()
-                raise
+            return SVDJacobian._make(_ops.svd_with_jacobian(A, None))  # (its errors name svd_jacobian)
     _check_matrix(A, "A", "svd_jacobian")
     tol = _check_tol(degenerate_tol, "svd_jacobian")
     if isinstance(max_bytes, bool) or not isinstance(max_bytes, numbers.Real):
@@ -129,8 +127,8 @@ def svd_jacobian(
         per = A.element_size() * math.prod(batch)
         raise ValueError(
             f"svd_jacobian(): the Jacobian of argument 'A' with shape {tuple(A.shape)} ({A.dtype}) needs "
-            f"{_gb(nbytes)} (dU {_gb(per * M * K * M * N)}, dS {_gb(per * K * M * N)}, dVh {_gb(per * K * N * M * N)}), "
-            f"more than max_bytes = {_gb(max_bytes)}. Pass a larger max_bytes, split the batch, or use "
+            f"{_size(nbytes)} (dU {_size(per * M * K * M * N)}, dS {_size(per * K * M * N)}, dVh {_size(per * K * N * M * N)}), "
+            f"more than max_bytes = {_size(math.floor(max_bytes))}. Pass a larger max_bytes, split the batch, or use "
             "vector-Jacobian / Jacobian-vector products through torch_svdjac.svd (O(N³) each)."
         )
     with _as_op("svd_jacobian"):
