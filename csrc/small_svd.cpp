@@ -11,6 +11,8 @@
 #include <cmath>
 #include <limits>
 
+#include <c10/util/Exception.h>
+
 #include "small.h"
 
 namespace svdjac {
@@ -199,7 +201,10 @@ bool use_small_path(int64_t M, int64_t N) {
   return M <= kSmallMax && N <= kSmallMax && M > 0 && N > 0;
 }
 
-void set_path(int64_t path) { g_path.store(path); }
+void set_path(int64_t path) {
+  TORCH_CHECK_VALUE(path == 0 || path == 1, "_set_path(): argument 'path' must be 0 (auto) or 1 (lapack), got ", path);
+  g_path.store(path);
+}
 int64_t get_path() { return g_path.load(); }
 
 template <typename T>

@@ -143,3 +143,15 @@ class TestOperatorChecks:
             ops.svd_jvp(torch.zeros(3, 4, dtype=torch.float64), U, S, Vh, False, None)
         with pytest.raises(ValueError, match="argument 'S' must have shape"):
             ops.svd_jvp(torch.zeros(4, 3, dtype=torch.float64), U, S[:2], Vh, False, None)
+
+
+def test_set_path_refuses_unknown_paths():
+    """set_path takes the names; the private operator under it refuses codes that name no
+    path (7 used to be stored, and get_path then failed)."""
+    with pytest.raises(ValueError, match="argument 'path' must be one of"):
+        torch_svdjac.set_path("fused")
+    before = torch_svdjac.get_path()
+    for code in (2, 7, -1):
+        with pytest.raises(ValueError, match=r"_set_path\(\): argument 'path' must be 0 \(auto\) or 1 \(lapack\)"):
+            ops._set_path(code)
+    assert torch_svdjac.get_path() == before

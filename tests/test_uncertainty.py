@@ -68,6 +68,61 @@ def test_chi2_radius_against_mpmath(dof, p):
     assert abs(float(mpmath.gammainc(dof / 2, 0, k * k / 2, regularized=True)) - p) < 1e-10
 
 
+@pytest.mark.parametrize("dof", [1, 3, 5])
+@pytest.mark.parametrize("q", [1e-6, 1e-10, 1e-12])
+def test_chi2_radius_far_tail(dof, q):
+    """p = 1 - q near 1: the radius is right to ~1e-12 relative (bisection on the complement;
+    on P itself it was 1e-8 at q = 1e-10 and 9e-7 at q = 1e-12). mpmath solves
+    Q(d/2, k²/2) = q at 40 digits as the reference."""
+    p = 1.0 - q  # the double nearest; its exact complement is the target
+    with mpmath.workdps(40):
+        target = 1 - mpmath.mpf(p)
+        lo, hi = mpmath.mpf(0), mpmath.mpf(100)  # Q(d/2, x) decreases in x
+        for _ in range(160):
+            mid = (lo + hi) / 2
+            lo, hi = (mid, hi) if mpmath.gammainc(dof / 2, mid, mpmath.inf, regularized=True) > target else (lo, mid)
+        ref = float(mpmath.sqrt(lo + hi))  # sqrt(2 x) at x = (lo + hi) / 2
+    assert abs(chi2_radius(p, dof) / ref - 1) < 1e-11
+
+
+@pytest.mark.parametrize(
+    "args, error, match",
+    [
+        ((0.5, float("inf")), ValueError, "'dof' must be"),
+        ((0.5, float("nan")), ValueError, "'dof' must be"),
+        ((0.5, 2.5), ValueError, "'dof' must be"),
+        ((0.5, "2"), TypeError, "'dof' must be an int"),
+        ((0.5, True), TypeError, "'dof' must be an int"),
+        ((float("nan"), 2), ValueError, "'p' must lie"),
+        (("0.5", 2), TypeError, "'p' must be a float"),
+    ],
+)
+def test_chi2_radius_refuses(args, error, match):
+    with pytest.raises(error, match=match):
+        chi2_radius(*args)
+    assert chi2_radius(0.75, 3.0) == chi2_radius(0.75, 3)  # an integral float is an int
+
+
+def test_argument_checks(gen):
+    x, m, C = torch.randn(5, 3, generator=gen), torch.zeros(3), torch.eye(3)
+    for rank, error in ((5, ValueError), (0, ValueError), (-1, ValueError), (2.0, TypeError), (True, TypeError)):
+        with pytest.raises(error, match="argument 'rank'"):
+            mahalanobis(x, m, C, rank=rank)
+    with pytest.raises(ValueError, match="'cov' is zero"):
+        coverage(x, m, torch.zeros(3, 3))
+    J, cov = torch.randn(2, 4, 3, generator=gen), torch.eye(3).expand(2, 3, 3)
+    assert propagate_covariance(J, cov, batch_dims=1).shape == (2, 4, 4)
+    for batch_dims, error in ((-1, ValueError), (1.0, TypeError), (True, TypeError), (2, ValueError)):
+        with pytest.raises(error, match="batch_dims|argument 'cov'"):
+            propagate_covariance(J, cov, batch_dims=batch_dims)
+    with pytest.raises(ValueError, match="batch dims of 'jacobian'"):
+        propagate_covariance(J, torch.eye(3).expand(3, 3, 3), batch_dims=1)
+    with pytest.raises(TypeError, match="argument 'cov_x' must be a torch.Tensor"):
+        covariance_of(torch.sin, torch.zeros(2), [[1.0, 0.0], [0.0, 1.0]])
+    with pytest.raises(TypeError, match="must return one tensor"):
+        covariance_of(lambda v: (v, v), torch.zeros(2), torch.eye(2))
+
+
 def test_chi2_radius_paper_value_and_errors():
     assert abs(chi2_radius(0.75, 2) - 1.665) < 5e-4
     with pytest.raises(ValueError, match="'p'"):

@@ -7,6 +7,7 @@ through any pipeline that calls :func:`torch_svdjac.svd` via ``torch.func.jacrev
 from __future__ import annotations
 
 import math
+import numbers
 from typing import Callable, Optional, Tuple
 
 import torch
@@ -29,6 +30,22 @@ def _split_jacobian(jacobian: Tensor, n_in: int, batch_dims: int) -> Tensor:
             f"multiply to the {n_in} variables of argument 'cov'"
         )
     return jacobian.reshape(*batch, math.prod(rest[:split]), n_in)
+
+
+def _check_int(value, name: str, op: str, low: int, high: Optional[int] = None) -> int:
+    """An integer argument in [low, high]: TypeError for a non-integer type (bool included),
+    ValueError outside the range."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{op}(): argument '{name}' must be an int, got {type(value).__name__}")
+    if value < low or (high is not None and value > high):
+        bounds = f">= {low}" if high is None else f"in [{low}, {high}]"
+        raise ValueError(f"{op}(): argument '{name}' must be {bounds}, got {value}")
+    return int(value)
+
+
+def _check_tensor(value, name: str, op: str) -> None:
+    if not isinstance(value, Tensor):
+        raise TypeError(f"{op}(): argument '{name}' must be a torch.Tensor, got {type(value).__name__}")
 
 
 def _numerical_rank(evals: Tensor) -> int:
@@ -55,8 +72,19 @@ def propagate_covariance(jacobian: Tensor, cov: Tensor, *, batch_dims: int = 0) 
         tensor([[4., 0.],
                 [0., 9.]])
     """
-    if cov.dim() < 2 + batch_dims or cov.shape[-1] != cov.shape[-2]:
-        raise ValueError(f"propagate_covariance(): argument 'cov' must be (*B, X, X), got shape {tuple(cov.shape)}")
+    op = "propagate_covariance"
+    _check_tensor(jacobian, "jacobian", op)
+    _check_tensor(cov, "cov", op)
+    batch_dims = _check_int(batch_dims, "batch_dims", op, 0)
+    if cov.dim() != 2 + batch_dims or cov.shape[-1] != cov.shape[-2]:
+        raise ValueError(
+            f"{op}(): argument 'cov' must be (*B, X, X) with {batch_dims} batch dims, got shape {tuple(cov.shape)}"
+        )
+    if jacobian.dim() < batch_dims + 1 or jacobian.shape[:batch_dims] != cov.shape[:batch_dims]:
+        raise ValueError(
+            f"{op}(): the batch dims of 'jacobian' {tuple(jacobian.shape[:batch_dims])} and 'cov' "
+            f"{tuple(cov.shape[:batch_dims])} differ (batch_dims = {batch_dims})"
+        )
     J = _split_jacobian(jacobian, cov.shape[-1], batch_dims)
     return J @ cov @ J.mT
 
@@ -83,6 +111,10 @@ def covariance_of(
     """
     if mode not in ("rev", "fwd"):
         raise ValueError(f"covariance_of(): argument 'mode' must be 'rev' or 'fwd', got {mode!r}")
+    if not callable(fn):
+        raise TypeError(f"covariance_of(): argument 'fn' must be callable, got {type(fn).__name__}")
+    _check_tensor(x, "x", "covariance_of")
+    _check_tensor(cov_x, "cov_x", "covariance_of")
     if cov_x.shape != (x.numel(), x.numel()):
         raise ValueError(
             f"covariance_of(): argument 'cov_x' must have shape ({x.numel()}, {x.numel()}) for x of shape "
@@ -90,6 +122,11 @@ def covariance_of(
         )
     transform = torch.func.jacrev if mode == "rev" else torch.func.jacfwd
     y = fn(x)
+    if not isinstance(y, Tensor):
+        raise TypeError(
+            f"covariance_of(): argument 'fn' must return one tensor, got {type(y).__name__} "
+            "(concatenate several outputs, e.g. torch.cat([a.flatten(), b.flatten()]))"
+        )
     J = transform(fn)(x).reshape(y.numel(), x.numel())
     return y, J @ cov_x @ J.mT
 
@@ -102,20 +139,34 @@ def chi2_radius(p: float, dof: int) -> float:
         >>> round(chi2_radius(0.75, 2), 3)
         1.665
     """
-    if not 0.0 < p < 1.0:
+    if isinstance(p, bool) or not isinstance(p, numbers.Real):
+        raise TypeError(f"chi2_radius(): argument 'p' must be a float, got {type(p).__name__}")
+    if not 0.0 < p < 1.0:  # (also NaN)
         raise ValueError(f"chi2_radius(): argument 'p' must lie in (0, 1), got {p!r}")
-    if int(dof) != dof or dof < 1:
-        raise ValueError(f"chi2_radius(): argument 'dof' must be a positive integer, got {dof!r}")
+    if isinstance(dof, numbers.Real) and not isinstance(dof, (bool, numbers.Integral)):
+        if not float(dof).is_integer():  # (also inf, NaN)
+            raise ValueError(f"chi2_radius(): argument 'dof' must be a positive integer, got {dof!r}")
+        dof = int(dof)  # 2.0
+    dof = _check_int(dof, "dof", "chi2_radius", 1)
     if dof == 2:
         return math.sqrt(-2.0 * math.log1p(-p))
-    # Bisection on the regularised lower incomplete gamma: P(χ²_d ≤ x) = P(d/2, x/2).
+    # Bisection for x = k²: P(χ²_d ≤ x) = P(d/2, x/2), the regularised lower incomplete gamma.
+    # Above the median on its complement Q = 1 - P, which resolves a tail p near 1 (1 - p is
+    # exact there) where P itself is flat in double precision.
     a = torch.tensor(dof / 2.0, dtype=torch.float64)
+    upper = p > 0.5
+    target = 1.0 - p if upper else p
+
+    def below(x: float) -> bool:  # whether x < k²
+        t = torch.tensor(x / 2.0, dtype=torch.float64)
+        return float(torch.special.gammaincc(a, t)) > target if upper else float(torch.special.gammainc(a, t)) < target
+
     lo, hi = 0.0, max(1.0, 4.0 * dof)
-    while float(torch.special.gammainc(a, torch.tensor(hi / 2.0, dtype=torch.float64))) < p:
+    while below(hi):
         hi *= 2.0
     for _ in range(200):
         mid = 0.5 * (lo + hi)
-        if float(torch.special.gammainc(a, torch.tensor(mid / 2.0, dtype=torch.float64))) < p:
+        if below(mid):
             lo = mid
         else:
             hi = mid
@@ -133,13 +184,15 @@ def mahalanobis(x: Tensor, mean: Tensor, cov: Tensor, *, rank: Optional[int] = N
         >>> mahalanobis(torch.tensor([[2.0, 0.0]]), torch.zeros(2), torch.diag(torch.tensor([4.0, 1.0])))
         tensor([1.])
     """
-    if cov.shape != (mean.shape[-1], mean.shape[-1]) or x.shape[-1] != mean.shape[-1]:
+    for name, t in (("x", x), ("mean", mean), ("cov", cov)):
+        _check_tensor(t, name, "mahalanobis")
+    if mean.dim() != 1 or cov.shape != (mean.shape[-1], mean.shape[-1]) or x.dim() < 1 or x.shape[-1] != mean.shape[-1]:
         raise ValueError(
             f"mahalanobis(): shapes of 'x' {tuple(x.shape)}, 'mean' {tuple(mean.shape)} and 'cov' "
             f"{tuple(cov.shape)} do not match (expected (*, D), (D,), (D, D))"
         )
     evals, evecs = torch.linalg.eigh(cov)  # ascending
-    rank = _numerical_rank(evals) if rank is None else rank
+    rank = _numerical_rank(evals) if rank is None else _check_int(rank, "rank", "mahalanobis", 1, mean.shape[-1])
     inv = torch.zeros_like(evals)
     if rank > 0:
         inv[-rank:] = 1.0 / evals[-rank:]
@@ -160,6 +213,9 @@ def coverage(samples: Tensor, mean: Tensor, cov: Tensor, p: float = 0.75, *, ran
         >>> abs(coverage(x, torch.zeros(2, dtype=torch.float64), torch.eye(2, dtype=torch.float64)) - 0.75) < 0.01
         True
     """
+    _check_tensor(cov, "cov", "coverage")
     rank = _numerical_rank(torch.linalg.eigvalsh(cov)) if rank is None else rank
+    if rank == 0:
+        raise ValueError("coverage(): argument 'cov' is zero: no ellipse")
     d = mahalanobis(samples, mean, cov, rank=rank)
     return float((d <= chi2_radius(p, rank)).double().mean())
