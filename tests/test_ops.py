@@ -155,3 +155,23 @@ def test_set_path_refuses_unknown_paths():
         with pytest.raises(ValueError, match=r"_set_path\(\): argument 'path' must be 0 \(auto\) or 1 \(lapack\)"):
             ops._set_path(code)
     assert torch_svdjac.get_path() == before
+
+
+def test_reference_svd_has_the_sign_convention(gen, kernel_path):
+    """reference.svd, what other devices run, returns the C++ op's signs (it kept torch's):
+    on the LAPACK path all factors agree to rounding (the same gesdd call), full_matrices'
+    extra columns included; the fused small kernels' extra columns are another basis of the
+    same complement, so there the first K agree."""
+    for shape in [(5, 3), (3, 5), (4, 4), (2, 6, 4), (2, 4, 6), (7, 1), (1, 7), (12, 9), (9, 12)]:
+        A = torch.randn(shape, generator=gen, dtype=torch.float64)
+        K = min(shape[-2:])
+        for full in (False, True):
+            (U, S, Vh), (Ur, Sr, Vhr) = ops.svd(A, full), reference.svd(A, full)
+            if kernel_path == "auto" and full:
+                U, Ur, Vh, Vhr = U[..., :K], Ur[..., :K], Vh[..., :K, :], Vhr[..., :K, :]
+            for a, b in ((U, Ur), (S, Sr), (Vh, Vhr)):
+                torch.testing.assert_close(b, a, atol=1e-12, rtol=0)
+    # a column whose largest entry is negative in torch's output is flipped, with its Vh row
+    A = torch.diag(torch.tensor([-3.0, 2.0], dtype=torch.float64))
+    U, S, Vh = reference.svd(A)
+    assert float(U[0, 0]) == 1.0 and float(Vh[0, 0]) == -1.0

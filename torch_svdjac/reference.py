@@ -52,8 +52,17 @@ def coupling(S: Tensor, tol: Optional[float] = None) -> Coupling:
 
 
 def svd(A: Tensor, full_matrices: bool = False) -> Tuple[Tensor, Tensor, Tensor]:
-    """Forward SVD with torch.linalg.svd, outputs made contiguous like the C++ op."""
+    """Forward SVD with torch.linalg.svd in the C++ op's sign convention (column k of U has its
+    first entry of largest magnitude positive, row k of Vh flipped with it; extra columns of U
+    and rows of Vh on their own), outputs contiguous like the C++ op's."""
     U, S, Vh = torch.linalg.svd(A, full_matrices=full_matrices)
+    K = S.shape[-1]
+    if U.numel() and Vh.numel():
+        # the sign of the first entry of largest magnitude (argmax takes the first), +1 for 0
+        sU = torch.gather(U, -2, U.abs().argmax(-2, keepdim=True)).ge(0).to(U.dtype) * 2 - 1  # (..., 1, ku)
+        sV = torch.gather(Vh, -1, Vh.abs().argmax(-1, keepdim=True)).ge(0).to(U.dtype) * 2 - 1  # (..., kv, 1)
+        sV = torch.cat([sU[..., 0, :K, None], sV[..., K:, :]], -2)  # rows k < K follow U's columns
+        U, Vh = U * sU, Vh * sV
     return U.contiguous(), S.contiguous(), Vh.contiguous()
 
 
