@@ -1,6 +1,7 @@
 // Reverse mode (VJP) of the SVD: DESIGN.md D5, with the full_matrices
 // columns of D6. Each chunk of the batch is processed with batched ATen ops.
 #include "common.h"
+#include "dense.h"
 #include "ops.h"
 #include "small.h"
 
@@ -80,7 +81,8 @@ Tensor svd_backward(const std::optional<Tensor>& gU, const std::optional<Tensor>
   if (K == 0 || !(gU || gS || gVh)) return at::zeros({b, M, N}, U.options()).view(shape);
   Tensor gA = at::empty({b, M, N}, U.options());  // every path writes all of it
 
-  if (use_small_path(M, N)) {
+  const bool small = use_small_path(M, N);
+  if (small || dense_serves(M, N, U.scalar_type() == at::kDouble)) {
     const int64_t ku = U.size(-1), kv = Vh.size(-2);
     auto contiguous = [](const std::optional<Tensor>& t) -> Tensor {
       return t ? t->contiguous() : Tensor();
@@ -95,10 +97,17 @@ Tensor svd_backward(const std::optional<Tensor>& gU, const std::optional<Tensor>
       const double tol_value = tol.value_or(0.0);
       const double* tol_ptr = tol ? &tol_value : nullptr;
       for_each_chunk(b, 8 * M * N * K, [&](int64_t begin, int64_t end) {
-        for (int64_t m = begin; m < end; ++m)
-          small_backward<scalar_t>(gu ? gu + m * M * ku : nullptr, gs ? gs + m * K : nullptr,
-                                   gvh ? gvh + m * kv * N : nullptr, u + m * M * ku, s + m * K,
-                                   vh + m * kv * N, M, N, ku, kv, tol_ptr, ga + m * M * N);
+        AlignedBuffer<scalar_t> scratch(small ? 0 : dense_backward_scratch(M, N));
+        for (int64_t m = begin; m < end; ++m) {
+          const scalar_t *gum = gu ? gu + m * M * ku : nullptr, *gsm = gs ? gs + m * K : nullptr,
+                         *gvhm = gvh ? gvh + m * kv * N : nullptr;
+          if (small)
+            small_backward<scalar_t>(gum, gsm, gvhm, u + m * M * ku, s + m * K, vh + m * kv * N, M, N, ku, kv,
+                                     tol_ptr, ga + m * M * N);
+          else
+            dense_backward<scalar_t>(gum, gsm, gvhm, u + m * M * ku, s + m * K, vh + m * kv * N, M, N, ku, kv,
+                                     tol_ptr, ga + m * M * N, scratch.data());
+        }
       });
     });
     return gA.view(shape);

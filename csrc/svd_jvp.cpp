@@ -1,6 +1,7 @@
 // Forward mode (JVP) of the SVD: DESIGN.md D4 = D1 + D2 + D3, with the
 // full_matrices columns of D6.
 #include "common.h"
+#include "dense.h"
 #include "ops.h"
 #include "small.h"
 
@@ -63,7 +64,8 @@ std::tuple<Tensor, Tensor, Tensor> svd_jvp(const Tensor& dA, const Tensor& U, co
     return K > 0 ? at::empty(like.sizes(), U.options()) : at::zeros(like.sizes(), U.options());
   };
   Tensor dU = make(Uf), dS = make(Sf), dVh = make(Vhf);
-  if (K > 0 && use_small_path(M, N)) {
+  const bool small = use_small_path(M, N);
+  if (K > 0 && (small || dense_serves(M, N, U.scalar_type() == at::kDouble))) {
     const int64_t ku = U.size(-1), kv = Vh.size(-2);
     const Tensor dAc = dAf.contiguous(), Uc = Uf.contiguous(), Sc = Sf.contiguous(),
                  Vhc = Vhf.contiguous();
@@ -75,9 +77,15 @@ std::tuple<Tensor, Tensor, Tensor> svd_jvp(const Tensor& dA, const Tensor& U, co
       const double tol_value = tol.value_or(0.0);
       const double* tol_ptr = tol ? &tol_value : nullptr;
       for_each_chunk(b, 8 * M * N * K, [&](int64_t begin, int64_t end) {
-        for (int64_t m = begin; m < end; ++m)
-          small_jvp<scalar_t>(da + m * M * N, u + m * M * ku, s + m * K, vh + m * kv * N, M, N,
-                              ku, kv, tol_ptr, du + m * M * ku, ds + m * K, dvh + m * kv * N);
+        AlignedBuffer<scalar_t> scratch(small ? 0 : dense_jvp_scratch(M, N));
+        for (int64_t m = begin; m < end; ++m) {
+          if (small)
+            small_jvp<scalar_t>(da + m * M * N, u + m * M * ku, s + m * K, vh + m * kv * N, M, N, ku, kv, tol_ptr,
+                                du + m * M * ku, ds + m * K, dvh + m * kv * N);
+          else
+            dense_jvp<scalar_t>(da + m * M * N, u + m * M * ku, s + m * K, vh + m * kv * N, M, N, ku, kv, tol_ptr,
+                                du + m * M * ku, ds + m * K, dvh + m * kv * N, scratch.data());
+        }
       });
     });
   } else if (K > 0) {
