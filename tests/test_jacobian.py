@@ -108,7 +108,8 @@ def test_every_entry_is_written(kernel_path):
     code = (
         "import torch, torch_svdjac\n"
         "from torch_svdjac import reference\n"
-        "assert float(torch.empty(4096, dtype=torch.float64)[0]) < -1e300  # the perturbation is active\n"
+        "if not float(torch.empty(4096, dtype=torch.float64)[0]) < -1e300:\n"
+        "    raise SystemExit('MALLOC_PERTURB_ is inactive')\n"
         "g = torch.Generator().manual_seed(0)\n"
         "worst = 0.0\n"
         "for threads in (1, 2):\n"
@@ -130,8 +131,9 @@ def test_every_entry_is_written(kernel_path):
     )
     env = dict(os.environ, MALLOC_PERTURB_="1", SVDJAC_PATH=kernel_path)
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
-    if out.returncode != 0 and "the perturbation is active" in out.stderr:
-        pytest.skip("this C library ignores MALLOC_PERTURB_ (glibc only): fresh allocations are not garbage")
+    if out.returncode != 0 and "MALLOC_PERTURB_ is inactive" in out.stderr:
+        # glibc's malloc only (not e.g. musl, macOS, or the sanitizer build's allocator)
+        pytest.skip("this allocator ignores MALLOC_PERTURB_: fresh allocations are not garbage")
     assert out.returncode == 0, out.stderr
     assert float(out.stdout.strip().splitlines()[-1]) <= 1.0
 
