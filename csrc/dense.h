@@ -8,7 +8,7 @@ namespace svdjac {
 
 // Whether these serve an M x N matrix: torch exports the BLAS they need (?gemm for float64
 // if `is_double`, else float32), every factor's size fits an int, and SVDJAC_DENSE=0 (read at
-// load, for tests of the fallback) does not turn them off. Otherwise batched ATen code serves.
+// the first call, for tests of the fallback) does not turn them off. Otherwise batched ATen code serves.
 bool dense_serves(int64_t M, int64_t N, bool is_double);
 
 // Scratch elements one call needs.

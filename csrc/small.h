@@ -29,7 +29,7 @@ namespace svdjac {
 constexpr int kSmallMax = 8;
 
 // Whether the fused small-matrix kernels serve a shape; `path` is the dispatch switch
-// (0 auto, 1 always LAPACK/ATen; set_path refuses anything else).
+// (0 auto, 1 always LAPACK and BLAS; set_path refuses anything else).
 bool use_small_path(int64_t M, int64_t N);
 void set_path(int64_t path);
 int64_t get_path();

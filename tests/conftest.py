@@ -19,7 +19,7 @@ def _restore_threads():
 
 @pytest.fixture(autouse=True, params=["auto", "lapack"])
 def kernel_path(request):
-    """Every test runs on both CPU paths: fused small-matrix kernels and LAPACK/ATen."""
+    """Every test runs on both CPU paths: fused small-matrix kernels and LAPACK + BLAS."""
     before = torch_svdjac.get_path()
     torch_svdjac.set_path(request.param)
     yield request.param

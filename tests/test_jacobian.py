@@ -449,17 +449,24 @@ _CASES = _routing_cases()
 _IDS = [c[0] for c in _CASES]
 
 
-def test_reverse_mode_through_vmap_of_svd_jacobian(gen):
+@pytest.mark.parametrize("compiled", [False, True])
+def test_reverse_mode_through_vmap_of_svd_jacobian(gen, compiled):
     """Gradients of a loss of vmap(svd_jacobian) reach the input and a closed-over parameter,
-    and equal those of the batched call (they were lost: the vmap level hid requires_grad)."""
+    and equal those of the batched call (they were lost, eagerly and compiled: the vmap
+    level hid requires_grad)."""
     B = torch.randn(3, 4, 4, generator=gen, dtype=torch.float64)
     W = torch.randn(4, 4, generator=gen, dtype=torch.float64)
     C = torch.randn(3, 4, 4, 4, generator=gen, dtype=torch.float64)
     grads = []
+    torch._dynamo.reset()
     for batched in (False, True):
         x, w = B.clone().requires_grad_(), W.clone().requires_grad_()
         f = lambda a: torch_svdjac.svd_jacobian(a @ w).dS
-        dS = f(x) if batched else torch.func.vmap(f)(x)
+        if batched:
+            dS = f(x)
+        else:
+            g = lambda x: torch.func.vmap(f)(x)
+            dS = (torch.compile(g, backend="aot_eager", fullgraph=True) if compiled else g)(x)
         grads.append(torch.autograd.grad((dS * C).sum(), (x, w)))
     for a, b in zip(*grads):
         assert float(b.abs().max()) > 0.1
@@ -553,8 +560,9 @@ def test_compiles_fullgraph(backend, monkeypatch):
     fused = torch_svdjac.jacobian._ops.svd_with_jacobian
     monkeypatch.setattr(torch_svdjac.jacobian._ops, "svd_with_jacobian", lambda *a: calls.append(1) or fused(*a))
     compiled = torch.compile(f, backend=backend, fullgraph=True)
-    torch.testing.assert_close(compiled(A), f(A), atol=1e-12, rtol=0)
-    assert calls  # the kernels served the compiled call
+    got = compiled(A)
+    assert calls  # the kernels served the compiled call (before the eager call below, which uses them too)
+    torch.testing.assert_close(got, f(A), atol=1e-12, rtol=0)
     x, y = A.clone().requires_grad_(), A.clone().requires_grad_()
     gx, = torch.autograd.grad(compiled(x), x)
     gy, = torch.autograd.grad(f(y), y)

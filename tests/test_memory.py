@@ -138,7 +138,7 @@ def test_svd_jacobian_rss_flat():
 
 def test_lapack_path_9x9_rss_flat(kernel_path):
     if kernel_path == "auto":
-        pytest.skip("9x9 is above the fused kernels' 8x8: both paths run LAPACK/ATen; measured under 'lapack'")
+        pytest.skip("9x9 is above the fused kernels' 8x8: both paths run LAPACK and BLAS; measured under 'lapack'")
     _, _, A9 = _inputs()
 
     def step(i):

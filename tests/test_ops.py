@@ -181,34 +181,39 @@ def test_reference_svd_has_the_sign_convention(gen, kernel_path):
     assert float(U[0, 0]) == 1.0 and float(Vh[0, 0]) == -1.0
 
 
-@pytest.mark.parametrize("dense", ["1", "0"])
-def test_backward_and_jvp_implementations_match_reference(dense):
-    """Above the fused kernels' sizes, backward and jvp run per matrix through BLAS ?gemm;
-    where torch exports no ?gemm (or with SVDJAC_DENSE=0, read at load, hence a fresh
-    process) batched ATen code does. Both against reference.py: tall, wide, square, batched,
-    full_matrices, a tolerance, missing cotangents, float32 and float64, both paths."""
+def test_backward_and_jvp_implementations_match_reference(kernel_path):
+    """Above the fused kernels' sizes (everywhere on the LAPACK path), backward and jvp run per
+    matrix through BLAS ?gemm; where torch exports no ?gemm (or with SVDJAC_DENSE=0, read at
+    the first call, hence a fresh process) batched ATen code does. Both against reference.py:
+    tall, wide, square, batched, full_matrices, a tolerance, missing cotangents, float32 and
+    float64; and the two settings differ in rounding, so each ran its own code."""
     code = (
-        "import torch, torch_svdjac\n"
+        "import hashlib, torch, torch_svdjac\n"
         "from torch_svdjac import reference\n"
         "g = torch.Generator().manual_seed(0)\n"
-        "worst = 0.0\n"
-        "for path in ('auto', 'lapack'):\n"
-        "    torch_svdjac.set_path(path)\n"
-        "    for shape in [(9, 9), (12, 7), (7, 12), (2, 10, 10), (33, 17), (3, 3), (5, 2)]:\n"
-        "        for dtype in (torch.float64, torch.float32):\n"
-        "            A = torch.randn(shape, generator=g, dtype=dtype)\n"
-        "            for full in (False, True):\n"
-        "                U, S, Vh = torch.ops.svdjac.svd(A, full)\n"
-        "                gU, gS, gVh, dA = (torch.randn(t.shape, generator=g, dtype=dtype) for t in (U, S, Vh, A))\n"
-        "                for tol in (None, 1e-3):\n"
-        "                    pairs = [(torch.ops.svdjac.svd_backward(*c, U, S, Vh, full, tol), reference.svd_backward(*c, U, S, Vh, full, tol))\n"
-        "                             for c in ((gU, gS, gVh), (None, gS, None), (gU, None, None), (None, None, gVh))]\n"
-        "                    pairs += zip(torch.ops.svdjac.svd_jvp(dA, U, S, Vh, full, tol), reference.svd_jvp(dA, U, S, Vh, full, tol))\n"
-        "                    scale = 1e-10 if dtype == torch.float64 else 1e-3\n"
-        "                    for a, b in pairs:\n"
-        "                        worst = max(worst, float((a - b).abs().max() / (1 + b.abs().max())) / scale)\n"
-        "print(worst)\n"
+        "worst, digest = 0.0, hashlib.sha256()\n"
+        "for shape in [(9, 9), (12, 7), (7, 12), (2, 10, 10), (33, 17), (3, 3), (5, 2)]:\n"
+        "    for dtype in (torch.float64, torch.float32):\n"
+        "        A = torch.randn(shape, generator=g, dtype=dtype)\n"
+        "        for full in (False, True):\n"
+        "            U, S, Vh = torch.ops.svdjac.svd(A, full)\n"
+        "            gU, gS, gVh, dA = (torch.randn(t.shape, generator=g, dtype=dtype) for t in (U, S, Vh, A))\n"
+        "            for tol in (None, 1e-3):\n"
+        "                pairs = [(torch.ops.svdjac.svd_backward(*c, U, S, Vh, full, tol), reference.svd_backward(*c, U, S, Vh, full, tol))\n"
+        "                         for c in ((gU, gS, gVh), (None, gS, None), (gU, None, None), (None, None, gVh))]\n"
+        "                pairs += zip(torch.ops.svdjac.svd_jvp(dA, U, S, Vh, full, tol), reference.svd_jvp(dA, U, S, Vh, full, tol))\n"
+        "                scale = 1e-10 if dtype == torch.float64 else 1e-3\n"
+        "                for a, b in pairs:\n"
+        "                    worst = max(worst, float((a - b).abs().max() / (1 + b.abs().max())) / scale)\n"
+        "                    if max(A.shape[-2:]) > 8: digest.update(a.numpy().tobytes())\n"
+        "print(worst, digest.hexdigest())\n"
     )
-    env = dict(os.environ, SVDJAC_DENSE=dense)
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-    assert float(out.stdout.strip().splitlines()[-1]) <= 1.0
+    digests = []
+    for dense in ("1", "0"):
+        env = dict(os.environ, SVDJAC_DENSE=dense, SVDJAC_PATH=kernel_path)
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+        assert out.returncode == 0, out.stderr
+        worst, digest = out.stdout.strip().splitlines()[-1].split()
+        assert float(worst) <= 1.0, (dense, worst)
+        digests.append(digest)
+    assert digests[0] != digests[1]

@@ -110,6 +110,13 @@ def test_argument_checks(gen):
             mahalanobis(x, m, C, rank=rank)
     with pytest.raises(ValueError, match="'cov' is zero"):
         coverage(x, m, torch.zeros(3, 3))
+    for rank, error in ((0, ValueError), (7, ValueError), (False, TypeError)):
+        with pytest.raises(error, match=r"coverage\(\): argument 'rank'"):
+            coverage(x, m, C, rank=rank)
+    with pytest.raises(TypeError, match=r"coverage\(\): argument 'samples'"):
+        coverage(x.tolist(), m, C)
+    with pytest.raises(ValueError, match=r"coverage\(\): shapes"):
+        coverage(x[0], m, C)
     J, cov = torch.randn(2, 4, 3, generator=gen), torch.eye(3).expand(2, 3, 3)
     assert propagate_covariance(J, cov, batch_dims=1).shape == (2, 4, 4)
     for batch_dims, error in ((-1, ValueError), (1.0, TypeError), (True, TypeError), (2, ValueError)):

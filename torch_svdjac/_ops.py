@@ -21,7 +21,8 @@ _PATHS = {"auto": 0, "lapack": 1}
 
 def set_path(path: str) -> None:
     """Chooses the CPU kernels: ``"auto"`` (default) runs the fused small-matrix kernels for
-    matrices up to 8 x 8 and LAPACK/ATen above; ``"lapack"`` runs LAPACK/ATen everywhere.
+    matrices up to 8 x 8 and LAPACK (the SVD) and BLAS (its derivatives) above; ``"lapack"``
+    runs LAPACK and BLAS everywhere.
     The environment variable ``SVDJAC_PATH`` sets it at import. Both paths return the same
     sign convention (see :func:`torch_svdjac.svd`)."""
     if path not in _PATHS:

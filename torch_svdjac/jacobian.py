@@ -8,7 +8,7 @@ from typing import NamedTuple, Optional
 import torch
 import torch.autograd.forward_ad as forward_ad
 from torch import Tensor
-from torch._C._functorch import get_interpreter_stack
+from torch._C._functorch import get_interpreter_stack, is_batchedtensor
 
 from . import _ops, reference
 from ._align import align_svd
@@ -135,9 +135,11 @@ def svd_jacobian(
         if torch.compiler.is_compiling():
             # Traced by Dynamo, which cannot trace the interpreter checks of _use_kernels. Only
             # reverse mode can differentiate the result here (a torch.func grad transform in
-            # the compiled function makes A require grad), so requires_grad decides.
+            # the compiled function makes A require grad), so requires_grad decides; a vmap
+            # level's BatchedTensor hides it (and Dynamo cannot unwrap one), so under vmap
+            # with grad mode on the differentiable path serves.
             _refuse_forward_mode_when_compiling("svd_jacobian")
-            kernels = A.is_cpu and not (A.requires_grad and torch.is_grad_enabled())
+            kernels = A.is_cpu and not (torch.is_grad_enabled() and (A.requires_grad or is_batchedtensor(A)))
         else:
             kernels = _use_kernels(A) and _nothing_differentiates_primals()
         if kernels:

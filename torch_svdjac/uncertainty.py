@@ -213,9 +213,17 @@ def coverage(samples: Tensor, mean: Tensor, cov: Tensor, p: float = 0.75, *, ran
         >>> abs(coverage(x, torch.zeros(2, dtype=torch.float64), torch.eye(2, dtype=torch.float64)) - 0.75) < 0.01
         True
     """
-    _check_tensor(cov, "cov", "coverage")
-    rank = _numerical_rank(torch.linalg.eigvalsh(cov)) if rank is None else rank
-    if rank == 0:
-        raise ValueError("coverage(): argument 'cov' is zero: no ellipse")
+    for name, t in (("samples", samples), ("mean", mean), ("cov", cov)):
+        _check_tensor(t, name, "coverage")
+    if mean.dim() != 1 or cov.shape != (mean.shape[-1], mean.shape[-1]) or samples.dim() != 2 or samples.shape[-1] != mean.shape[-1]:
+        raise ValueError(
+            f"coverage(): shapes of 'samples' {tuple(samples.shape)}, 'mean' {tuple(mean.shape)} and 'cov' "
+            f"{tuple(cov.shape)} do not match (expected (n, D), (D,), (D, D))"
+        )
+    if rank is None:
+        rank = _numerical_rank(torch.linalg.eigvalsh(cov))
+        if rank == 0:
+            raise ValueError("coverage(): argument 'cov' is zero: no ellipse")
+    rank = _check_int(rank, "rank", "coverage", 1, mean.shape[-1])
     d = mahalanobis(samples, mean, cov, rank=rank)
     return float((d <= chi2_radius(p, rank)).double().mean())
