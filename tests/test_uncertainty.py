@@ -85,6 +85,20 @@ def test_chi2_radius_far_tail(dof, q):
     assert abs(chi2_radius(p, dof) / ref - 1) < 1e-11
 
 
+@pytest.mark.parametrize("dof, p", [(1, 1e-150), (1, 1e-20), (1, 1e-5), (3, 1e-300), (3, 1e-20), (7, 1e-300), (7, 1e-5)])
+def test_chi2_radius_tiny_p(dof, p):
+    """A tiny p has a tiny radius (P(χ²_d ≤ k²) ~ k^d): right to 1e-12 relative (bisection on
+    log k²; on k² itself it bottomed out near 1e-30 for p = 1e-300) while k² is a double
+    (dof = 1 needs p above ~1e-160). mpmath at 40 digits."""
+    with mpmath.workdps(40):
+        lo, hi = mpmath.mpf(-1500), mpmath.mpf(10)  # log x; P(d/2, x/2) increases in x
+        for _ in range(200):
+            mid = (lo + hi) / 2
+            lo, hi = (mid, hi) if mpmath.gammainc(dof / 2, 0, mpmath.exp(mid) / 2, regularized=True) < p else (lo, mid)
+        ref = float(mpmath.exp((lo + hi) / 4))
+    assert abs(chi2_radius(p, dof) / ref - 1) < 1e-12
+
+
 @pytest.mark.parametrize(
     "args, error, match",
     [

@@ -161,16 +161,19 @@ def chi2_radius(p: float, dof: int) -> float:
         t = torch.tensor(x / 2.0, dtype=torch.float64)
         return float(torch.special.gammaincc(a, t)) > target if upper else float(torch.special.gammainc(a, t)) < target
 
-    lo, hi = 0.0, max(1.0, 4.0 * dof)
-    while below(hi):
-        hi *= 2.0
+    # On log x: a tiny p has a tiny k² (P ~ x^(d/2) near 0), which halving an interval from
+    # [0, hi] 200 times cannot resolve below ~1e-59 (k² itself must be a double: for dof = 1,
+    # p above ~1e-160).
+    lo, hi = -1500.0, math.log(max(1.0, 4.0 * dof))  # exp(-1500) is 0.0, where P = 0 < p
+    while below(math.exp(hi)):
+        hi += math.log(2.0)
     for _ in range(200):
         mid = 0.5 * (lo + hi)
-        if below(mid):
+        if below(math.exp(mid)):
             lo = mid
         else:
             hi = mid
-    return math.sqrt(0.5 * (lo + hi))
+    return math.exp(0.25 * (lo + hi))  # sqrt(x) at log x = (lo + hi) / 2
 
 
 def mahalanobis(x: Tensor, mean: Tensor, cov: Tensor, *, rank: Optional[int] = None) -> Tensor:
