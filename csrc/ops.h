@@ -10,8 +10,8 @@
 
 namespace svdjac {
 
-// `op`: the function the errors name (svd_with_jacobian passes "svd_jacobian").
 std::tuple<at::Tensor, at::Tensor, at::Tensor> svd(const at::Tensor& A, bool full_matrices);
+// svd whose errors name `op` (svd_with_jacobian passes "svd_jacobian").
 std::tuple<at::Tensor, at::Tensor, at::Tensor> svd_named(const at::Tensor& A, bool full_matrices, const char* op);
 
 at::Tensor svd_backward(const std::optional<at::Tensor>& gU, const std::optional<at::Tensor>& gS,

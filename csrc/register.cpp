@@ -22,7 +22,7 @@ TORCH_LIBRARY(svdjac, m) {
   m.def(
       "svd_jvp(Tensor dA, Tensor U, Tensor S, Tensor Vh, bool full_matrices, float? tol) "
       "-> (Tensor dU, Tensor dS, Tensor dVh)");
-  // Which kernels serve small matrices: 0 auto (fused up to 8 x 8), 1 LAPACK/ATen only.
+  // Which kernels serve small matrices: 0 auto (fused up to 8 x 8), 1 LAPACK and BLAS only.
   m.def("_set_path(int path) -> ()", [](int64_t path) { svdjac::set_path(path); });
   m.def("_get_path() -> int", []() { return svdjac::get_path(); });
   m.def("svd_jacobian(Tensor U, Tensor S, Tensor Vh, float? tol) -> (Tensor dU, Tensor dS, Tensor dVh)");

@@ -1,5 +1,6 @@
-// Reverse mode (VJP) of the SVD: DESIGN.md D5, with the full_matrices
-// columns of D6. Each chunk of the batch is processed with batched ATen ops.
+// Reverse mode (VJP) of the SVD: DESIGN.md D5, with the full_matrices columns of D6. Per
+// matrix: the fused loops of small_grad.cpp up to 8 x 8, BLAS above (dense_grad.cpp); the
+// batched ATen code here only where torch exports no ?gemm (or SVDJAC_DENSE=0).
 #include "common.h"
 #include "dense.h"
 #include "ops.h"

@@ -1,5 +1,5 @@
-// Forward mode (JVP) of the SVD: DESIGN.md D4 = D1 + D2 + D3, with the
-// full_matrices columns of D6.
+// Forward mode (JVP) of the SVD: DESIGN.md D4 = D1 + D2 + D3, with the full_matrices columns
+// of D6. Per matrix as svd_backward.cpp: fused loops, BLAS, or (without ?gemm) batched ATen.
 #include "common.h"
 #include "dense.h"
 #include "ops.h"

@@ -48,6 +48,18 @@ def _check_tensor(value, name: str, op: str) -> None:
         raise TypeError(f"{op}(): argument '{name}' must be a torch.Tensor, got {type(value).__name__}")
 
 
+def _check_points(x, x_name: str, mean, cov, op: str, batched: bool = False) -> None:
+    """Tensors ``x (*, D)`` (``(n, D)`` if ``batched``), ``mean (D,)`` and ``cov (D, D)``."""
+    for name, t in ((x_name, x), ("mean", mean), ("cov", cov)):
+        _check_tensor(t, name, op)
+    D = mean.shape[-1] if mean.dim() == 1 else -1
+    if D < 0 or cov.shape != (D, D) or (x.dim() != 2 if batched else x.dim() < 1) or x.shape[-1] != D:
+        raise ValueError(
+            f"{op}(): shapes of '{x_name}' {tuple(x.shape)}, 'mean' {tuple(mean.shape)} and 'cov' "
+            f"{tuple(cov.shape)} do not match (expected {'(n, D)' if batched else '(*, D)'}, (D,), (D, D))"
+        )
+
+
 def _numerical_rank(evals: Tensor) -> int:
     """Eigenvalues of a covariance above D · eps · λ_max."""
     return int((evals > evals.max() * evals.shape[-1] * torch.finfo(evals.dtype).eps).sum())
@@ -187,13 +199,7 @@ def mahalanobis(x: Tensor, mean: Tensor, cov: Tensor, *, rank: Optional[int] = N
         >>> mahalanobis(torch.tensor([[2.0, 0.0]]), torch.zeros(2), torch.diag(torch.tensor([4.0, 1.0])))
         tensor([1.])
     """
-    for name, t in (("x", x), ("mean", mean), ("cov", cov)):
-        _check_tensor(t, name, "mahalanobis")
-    if mean.dim() != 1 or cov.shape != (mean.shape[-1], mean.shape[-1]) or x.dim() < 1 or x.shape[-1] != mean.shape[-1]:
-        raise ValueError(
-            f"mahalanobis(): shapes of 'x' {tuple(x.shape)}, 'mean' {tuple(mean.shape)} and 'cov' "
-            f"{tuple(cov.shape)} do not match (expected (*, D), (D,), (D, D))"
-        )
+    _check_points(x, "x", mean, cov, "mahalanobis")
     evals, evecs = torch.linalg.eigh(cov)  # ascending
     rank = _numerical_rank(evals) if rank is None else _check_int(rank, "rank", "mahalanobis", 1, mean.shape[-1])
     inv = torch.zeros_like(evals)
@@ -216,13 +222,7 @@ def coverage(samples: Tensor, mean: Tensor, cov: Tensor, p: float = 0.75, *, ran
         >>> abs(coverage(x, torch.zeros(2, dtype=torch.float64), torch.eye(2, dtype=torch.float64)) - 0.75) < 0.01
         True
     """
-    for name, t in (("samples", samples), ("mean", mean), ("cov", cov)):
-        _check_tensor(t, name, "coverage")
-    if mean.dim() != 1 or cov.shape != (mean.shape[-1], mean.shape[-1]) or samples.dim() != 2 or samples.shape[-1] != mean.shape[-1]:
-        raise ValueError(
-            f"coverage(): shapes of 'samples' {tuple(samples.shape)}, 'mean' {tuple(mean.shape)} and 'cov' "
-            f"{tuple(cov.shape)} do not match (expected (n, D), (D,), (D, D))"
-        )
+    _check_points(samples, "samples", mean, cov, "coverage", batched=True)
     if rank is None:
         rank = _numerical_rank(torch.linalg.eigvalsh(cov))
         if rank == 0:
