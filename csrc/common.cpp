@@ -1,7 +1,5 @@
 #include "common.h"
 
-#include "small.h"
-
 #include <sstream>
 
 namespace svdjac {
@@ -54,25 +52,6 @@ at::Tensor flatten_batch(const at::Tensor& t, int64_t core) {
   for (int64_t d = 0; d < t.dim() - core; ++d) b *= t.size(d);
   shape[0] = b;
   return t.reshape(shape);
-}
-
-Coupling coupling(const at::Tensor& S_in, std::optional<double> tol) {
-  // One loop per matrix (scalar_coupling, which the fused kernels use too) rather than a
-  // chain of ~20 ATen ops (backward of one 32x32 matrix: 60 -> 43 us).
-  const at::Tensor S = S_in.contiguous();
-  const int64_t b = S.size(0), K = S.size(-1);
-  Coupling c{at::empty({b, K, K}, S.options()), at::empty({b, K, K}, S.options()), at::empty({b, K}, S.options())};
-  const double tol_value = tol.value_or(0.0);
-  const double* tol_ptr = tol ? &tol_value : nullptr;
-  AT_DISPATCH_FLOATING_TYPES(S.scalar_type(), "coupling", [&] {
-    const scalar_t* s = S.const_data_ptr<scalar_t>();
-    scalar_t *e = c.E.data_ptr<scalar_t>(), *f = c.F.data_ptr<scalar_t>(), *sinv = c.Sinv.data_ptr<scalar_t>();
-    for_each_chunk(b, 4 * K * K, [&](int64_t begin, int64_t end) {
-      for (int64_t m = begin; m < end; ++m)
-        scalar_coupling(s + m * K, static_cast<int>(K), tol_ptr, e + m * K * K, f + m * K * K, sinv + m * K);
-    });
-  });
-  return c;
 }
 
 }  // namespace svdjac

@@ -1,5 +1,4 @@
-// Shared helpers of the svdjac CPU kernels: argument checks, the batch loop,
-// and the degeneracy-aware coupling matrices of DESIGN.md D2/D8.
+// Shared helpers of the svdjac CPU kernels: argument checks, the batch loop and scratch.
 #pragma once
 
 #include <ATen/ATen.h>
@@ -33,18 +32,6 @@ void for_each_chunk(int64_t batch, int64_t work, const Fn& fn) {
   const int64_t grain = std::max<int64_t>(1, target / std::max<int64_t>(1, work));
   at::parallel_for(0, batch, grain, fn);
 }
-
-// The coupling matrices of DESIGN.md D2 for singular values s (b, K):
-//   E_kl = 1/(s_l - s_k), F_kl = 1/(s_l + s_k) off the diagonal, each 0 where
-//   its denominator is within tau (D8), and 0 on the diagonal;
-//   Sinv_k = 1/s_k, 0 where s_k <= tau (D3).
-// tau is `tol` when given, else 8 * K * eps(dtype) * s_max per matrix.
-struct Coupling {
-  at::Tensor E;     // (b, K, K)
-  at::Tensor F;     // (b, K, K)
-  at::Tensor Sinv;  // (b, K)
-};
-Coupling coupling(const at::Tensor& S, std::optional<double> tol);
 
 // The batch dims of `t` (all but its last `core`) followed by `dims`: the shape an output
 // with trailing dims `dims` takes for the batch of `t`.

@@ -1,4 +1,4 @@
-// Per-matrix reverse and forward mode of the SVD through BLAS (dense_grad.cpp), for matrices
+// Per-matrix reverse and forward mode of the SVD through ?gemm (dense_grad.cpp), for matrices
 // above the fused kernels' sizes. Row-major factors as small.h: U (M, ku), S (K), Vh (kv, N).
 #pragma once
 
@@ -6,23 +6,18 @@
 
 namespace svdjac {
 
-// Whether these serve an M x N matrix: torch exports the BLAS they need (?gemm for float64
-// if `is_double`, else float32), every factor's size fits an int, and SVDJAC_DENSE=0 (read at
-// the first call, for tests of the fallback) does not turn them off. Otherwise batched ATen code serves.
-bool dense_serves(int64_t M, int64_t N, bool is_double);
-
 // Scratch elements one call needs.
-int64_t dense_backward_scratch(int M, int N);
-int64_t dense_jvp_scratch(int M, int N);
+int64_t dense_backward_scratch(int64_t M, int64_t N);
+int64_t dense_jvp_scratch(int64_t M, int64_t N);
 
 // gA (M x N) = VJP of DESIGN.md D5/D6; gU, gS, gVh may be null (zero).
 template <typename T>
-void dense_backward(const T* gU, const T* gS, const T* gVh, const T* U, const T* S, const T* Vh, int M, int N, int ku,
-                    int kv, const double* tol, T* gA, T* scratch);
+void dense_backward(const T* gU, const T* gS, const T* gVh, const T* U, const T* S, const T* Vh, int64_t M,
+                    int64_t N, int64_t ku, int64_t kv, const double* tol, T* gA, T* scratch);
 
 // (dU, dS, dVh) = JVP of DESIGN.md D4/D6 for the tangent dA (M x N); every entry is written.
 template <typename T>
-void dense_jvp(const T* dA, const T* U, const T* S, const T* Vh, int M, int N, int ku, int kv, const double* tol,
-               T* dU, T* dS, T* dVh, T* scratch);
+void dense_jvp(const T* dA, const T* U, const T* S, const T* Vh, int64_t M, int64_t N, int64_t ku, int64_t kv,
+               const double* tol, T* dU, T* dS, T* dVh, T* scratch);
 
 }  // namespace svdjac

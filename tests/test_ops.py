@@ -183,16 +183,18 @@ def test_reference_svd_has_the_sign_convention(gen, kernel_path):
 
 def test_backward_and_jvp_implementations_match_reference(kernel_path):
     """Above the fused kernels' sizes (everywhere on the LAPACK path), backward and jvp run per
-    matrix through BLAS ?gemm; where torch exports no ?gemm (or with SVDJAC_DENSE=0, read at
-    the first call, hence a fresh process) batched ATen code does. Both against reference.py:
-    tall, wide, square, batched, full_matrices, a tolerance, missing cotangents, float32 and
-    float64; and the two settings differ in rounding, so each ran its own code."""
+    matrix as ?gemm products: BLAS where torch exports it; otherwise (or with SVDJAC_BLAS=0,
+    read at the first call, hence a fresh process) plain loops for small products and ATen's CPU
+    matmul for larger ones. Both settings against reference.py: tall, wide, square, batched,
+    full_matrices, a tolerance, missing cotangents, float32 and float64. Each setting ran its own
+    code: only the fallback's matmul shows in the profiler (one 40 x 40 backward and jvp), and
+    the loops round differently from BLAS (the outputs' digests differ)."""
     code = (
         "import hashlib, torch, torch_svdjac\n"
         "from torch_svdjac import reference\n"
         "g = torch.Generator().manual_seed(0)\n"
         "worst, digest = 0.0, hashlib.sha256()\n"
-        "for shape in [(9, 9), (12, 7), (7, 12), (2, 10, 10), (33, 17), (3, 3), (5, 2)]:\n"
+        "for shape in [(9, 9), (12, 7), (7, 12), (2, 10, 10), (33, 17), (17, 33), (40, 40), (3, 3), (5, 2)]:\n"
         "    for dtype in (torch.float64, torch.float32):\n"
         "        A = torch.randn(shape, generator=g, dtype=dtype)\n"
         "        for full in (False, True):\n"
@@ -206,14 +208,21 @@ def test_backward_and_jvp_implementations_match_reference(kernel_path):
         "                for a, b in pairs:\n"
         "                    worst = max(worst, float((a - b).abs().max() / (1 + b.abs().max())) / scale)\n"
         "                    if max(A.shape[-2:]) > 8: digest.update(a.numpy().tobytes())\n"
-        "print(worst, digest.hexdigest())\n"
+        "A = torch.randn(40, 40, generator=g, dtype=torch.float64)\n"
+        "U, S, Vh = torch.ops.svdjac.svd(A, False)\n"
+        "with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:\n"
+        "    torch.ops.svdjac.svd_backward(U, S, Vh, U, S, Vh, False, None)\n"
+        "    torch.ops.svdjac.svd_jvp(A, U, S, Vh, False, None)\n"
+        "calls = sum(e.count for e in prof.key_averages() if e.key == 'svdjac::gemm_fallback')\n"
+        "print(worst, digest.hexdigest(), calls)\n"
     )
     digests = []
-    for dense in ("1", "0"):
-        env = dict(os.environ, SVDJAC_DENSE=dense, SVDJAC_PATH=kernel_path)
+    for blas in ("1", "0"):
+        env = dict(os.environ, SVDJAC_BLAS=blas, SVDJAC_PATH=kernel_path)
         out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
         assert out.returncode == 0, out.stderr
-        worst, digest = out.stdout.strip().splitlines()[-1].split()
-        assert float(worst) <= 1.0, (dense, worst)
+        worst, digest, calls = out.stdout.strip().splitlines()[-1].split()
+        assert float(worst) <= 1.0, (blas, worst)
+        assert (int(calls) > 0) == (blas == "0"), (blas, calls)
         digests.append(digest)
     assert digests[0] != digests[1]
