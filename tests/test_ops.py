@@ -226,3 +226,15 @@ def test_backward_and_jvp_implementations_match_reference(kernel_path):
         assert (int(calls) > 0) == (blas == "0"), (blas, calls)
         digests.append(digest)
     assert digests[0] != digests[1]
+
+
+def test_tall_matrix_beyond_int_squared(gen):
+    """max(M, N)^2 above 2^31 - 1 (int indices of M x M would overflow): backward and jvp
+    still match reference.py (the thin factors are small)."""
+    A = torch.randn(46341, 3, generator=gen, dtype=torch.float64)
+    U, S, Vh = torch.ops.svdjac.svd(A, False)
+    gU, gS, gVh = (torch.randn(t.shape, generator=gen, dtype=torch.float64) for t in (U, S, Vh))
+    got = torch.ops.svdjac.svd_backward(gU, gS, gVh, U, S, Vh, False, None)
+    torch.testing.assert_close(got, reference.svd_backward(gU, gS, gVh, U, S, Vh, False, None), rtol=1e-12, atol=1e-12)
+    for a, b in zip(torch.ops.svdjac.svd_jvp(A, U, S, Vh, False, None), reference.svd_jvp(A, U, S, Vh, False, None)):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
