@@ -43,6 +43,23 @@ class TestFundamental8Point:
         w = torch.ones(1, 10, dtype=torch.float64, requires_grad=True)
         assert torch.autograd.gradcheck(lambda a, b, w: fundamental_8point(a, b, w), (p1, p2, w))
 
+    @pytest.mark.parametrize("n_points", [8, 16])
+    def test_covariance_gradient_at_noise_free_points(self, n_points):
+        """At noise-free points the design matrix has s_9 = 0; d(cov_F)/d(points) is a second
+        derivative through its null vector, and matches central differences (it was 0.7 % off
+        when taken through the tall matrix's own SVD, whose S+ drops a 0·∞ term)."""
+        s = scene(n_points, seed=1)
+        p1, p2 = s.points1[None], s.points2[None]
+
+        def cov(x):
+            return fundamental_with_covariance(x, p2, sigma=0.5)[1].flatten()
+
+        J = torch.func.jacrev(cov)(p1).reshape(81, -1)
+        h = 1e-5
+        steps = torch.eye(p1.numel(), dtype=p1.dtype).reshape(-1, *p1.shape)
+        D = torch.stack([(cov(p1 + h * e) - cov(p1 - h * e)) / (2 * h) for e in steps], -1)
+        assert float((J - D).abs().max() / D.abs().max()) < 1e-6
+
     def test_bad_input(self):
         p = torch.zeros(1, 10, 2, dtype=torch.float64)
         with pytest.raises(ValueError, match=r"'points1' must have shape \(B, N, 2\)"):

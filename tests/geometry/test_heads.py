@@ -20,10 +20,10 @@ def data():
     return s, noisy1, w
 
 
-def gradcheck(head, p1, p2, w, outputs=slice(None), atol=1e-5):
+def gradcheck(head, p1, p2, w, outputs=slice(None), atol=1e-8, rtol=1e-6):
     # eps = 1e-4: pixel epipoles (~500 px) amplify rounding in a smaller step beyond atol
     fn = lambda a, b, c: tuple(head(a, b, c))[outputs]  # noqa: E731
-    return torch.autograd.gradcheck(fn, (p1, p2, w), eps=1e-4, atol=atol, rtol=1e-3)
+    return torch.autograd.gradcheck(fn, (p1, p2, w), eps=1e-4, atol=atol, rtol=rtol)
 
 
 def inputs(s, noisy1, w, exact):
@@ -34,21 +34,27 @@ def inputs(s, noisy1, w, exact):
 def test_heads_gradcheck_noisy(data):
     """Every output, covariances included, to the points and the weights."""
     s, noisy1, w = data
-    for head in (FundamentalCovarianceHead(0.5), EpipoleCovarianceHead(0.5), RelativePoseCovarianceHead(s.K1, s.K2, 0.5)):
-        assert gradcheck(head, *inputs(s, noisy1, w, exact=False))
+    args = inputs(s, noisy1, w, exact=False)
+    assert gradcheck(FundamentalCovarianceHead(0.5), *args)
+    assert gradcheck(RelativePoseCovarianceHead(s.K1, s.K2, 0.5), *args)
+    # epipoles of ~6000 px: differences of such values carry rounding of ~1e-4
+    assert gradcheck(EpipoleCovarianceHead(0.5), *args, atol=1e-5, rtol=1e-3)
 
 
 def test_heads_gradcheck_at_exact_essential(data):
-    """Noise-free points make E = K2ᵀ F K1 exactly essential (s_1 = s_2): every output passes
-    gradcheck, cov_R and cov_t included — second derivatives through the repeated pair, exact
-    because the pose is computed from the null vectors and the closed-form orthogonal factor
-    (pose._candidates), never from the pair's individual singular vectors."""
+    """Noise-free points make E = K2ᵀ F K1 exactly essential (s_1 = s_2) and the design matrix
+    exactly singular (s_9 = 0): every output passes gradcheck, cov_R and cov_t included —
+    second derivatives through the repeated pair, exact because the pose is computed from the
+    null vectors and the closed-form orthogonal factor (pose._candidates), never from the
+    pair's individual singular vectors; and through s_9 = 0, exact because the derivatives of
+    F's null vector come from the Gram matrix (epipolar._null_vector). The tolerances
+    (atol 1e-8, rtol 1e-6) fail the pose head when they came from the tall design matrix's SVD."""
     s, noisy1, w = data
     args = inputs(s, noisy1, w, exact=True)
     assert gradcheck(FundamentalCovarianceHead(0.5), *args)
     # exact data: the epipoles do not depend on the weights, and the differences of ~500 px
     # values are rounding noise of ~1e-5: a relative 2e-7 tolerance
-    assert gradcheck(EpipoleCovarianceHead(0.5), *args, atol=1e-4)
+    assert gradcheck(EpipoleCovarianceHead(0.5), *args, atol=1e-4, rtol=1e-3)
     assert gradcheck(RelativePoseCovarianceHead(s.K1, s.K2, 0.5), *args)
 
 

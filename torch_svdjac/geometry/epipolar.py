@@ -109,10 +109,25 @@ def _eight_point(points1: Tensor, points2: Tensor, weights: Optional[Tensor]) ->
     A = (x2.unsqueeze(-1) * x1.unsqueeze(-2)).flatten(-2)  # rows kron(x2, x1): x2ᵀ F x1 = A vec(F)
     if weights is not None:
         A = A * weights.unsqueeze(-1)
-    # N = 8 leaves the null vector outside the thin SVD: take it from the full V (DESIGN.md D6).
-    _, _, Vh = svd(A, full_matrices=A.shape[-2] < 9)
-    Fn = _rank2(Vh[..., 8, :].reshape(*A.shape[:-2], 3, 3))
+    Fn = _rank2(_null_vector(A).reshape(*A.shape[:-2], 3, 3))
     return normalize_fundamental(T2.mT @ Fn @ T1)
+
+
+def _null_vector(A: Tensor) -> Tensor:
+    """The right singular vector (..., 9) of the smallest singular value of A (..., N, 9).
+
+    Its value comes from the SVD of A; its derivatives, of every order, from the SVD of the
+    Gram matrix AᵀA (the same vector, up to a sign aligned here). At noise-free points s_9 = 0:
+    A's other left null directions then lie outside its SVD, and second derivatives through
+    it lose their term (the 0·∞ limit that S+ drops; README, limitations). The 9 × 9 Gram
+    matrix has a simple zero singular value and no such directions, so they stay exact, while
+    the value keeps the accuracy of A's own SVD (the Gram matrix squares its conditioning).
+    """
+    # N = 8 leaves the null vector outside the thin SVD: take it from the full V (DESIGN.md D6).
+    v = svd(A, full_matrices=A.shape[-2] < 9).Vh[..., 8, :]
+    w = svd(A.mT @ A).Vh[..., 8, :]
+    w = w * torch.where((w * v).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(w.dtype).detach()
+    return v.detach() + (w - w.detach())
 
 
 def fundamental_with_covariance(
