@@ -79,6 +79,13 @@ def test_bad_step(step, error):
         torch_svdjac.finite_difference_jacobian(torch.eye(3, dtype=torch.float64), step=step)
 
 
+@pytest.mark.parametrize("full", ["no", 1, None])
+def test_full_matrices_must_be_a_bool(full):
+    """As torch.linalg.svd: a string used to count as True."""
+    with pytest.raises(TypeError, match="svd\\(\\): argument 'full_matrices' must be a bool"):
+        torch_svdjac.svd(torch.eye(3, dtype=torch.float64), full_matrices=full)
+
+
 @pytest.mark.parametrize("op", ["svdvals", "svd_jacobian"])
 @pytest.mark.parametrize("tol", [-1.0, math.nan, math.inf, 10**400, -(10**400)])
 def test_bad_tolerance(op, tol):

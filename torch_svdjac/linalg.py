@@ -136,6 +136,8 @@ def svd(A: Tensor, full_matrices: bool = False, *, degenerate_tol: Optional[floa
         True
     """
     _check_matrix(A, "A", "svd")
+    if not isinstance(full_matrices, bool):
+        raise TypeError(f"svd(): argument 'full_matrices' must be a bool, got {type(full_matrices).__name__}")
     tol = _check_tol(degenerate_tol, "svd")
     if _plain_eager(A):
         if not (A.requires_grad and torch.is_grad_enabled()):

@@ -3,6 +3,7 @@ import pytest
 import torch
 
 from torch_svdjac.geometry import (
+    FundamentalCovarianceHead,
     add_noise,
     epipoles_on_sphere_with_covariance,
     epipoles_with_covariance,
@@ -154,3 +155,41 @@ def test_refined_covariance_monte_carlo():
     ratio = float(cov[0].trace() / torch.cov(samples.T).trace())
     assert 0.6 <= frac <= 0.9, frac  # 120 samples: a wider band than the 600-sample tests
     assert 1 / 1.5 <= ratio <= 1.5, ratio
+
+
+def test_bad_covariance_arguments():
+    """sigma, zero and rank-1 F, refine=True with gradients: clear errors (they gave NaN
+    covariances, e = (0, 0) with zero covariance, inf epipoles, and a silently detached F)."""
+    s = scene(12)
+    p1, p2 = s.points1[None], s.points2[None]
+    for sigma in (float("nan"), float("inf"), -1.0):
+        with pytest.raises(ValueError, match="'sigma' must be finite and >= 0"):
+            fundamental_with_covariance(p1, p2, sigma=sigma)
+    with pytest.raises(TypeError, match="'sigma' must be a real number, got str"):
+        fundamental_with_covariance(p1, p2, sigma="a")
+    with pytest.raises(ValueError, match="'sigma' must be finite and >= 0"):
+        FundamentalCovarianceHead(float("inf"))
+    C = torch.eye(9, dtype=torch.float64)[None]
+    zero = torch.zeros(1, 3, 3, dtype=torch.float64)
+    rank1 = torch.outer(torch.tensor([1.0, 2, 3]), torch.tensor([1.0, 0, 1])).double()[None]
+    for fn in (epipoles_with_covariance, epipoles_on_sphere_with_covariance):
+        with pytest.raises(ValueError, match="'F' is zero at batch index 0"):
+            fn(zero, C)
+        with pytest.raises(ValueError, match="'F' has rank below 2 at batch index 0"):
+            fn(rank1, C)
+    with pytest.raises(NotImplementedError, match="refine=True gives no gradients"):
+        fundamental_with_covariance(p1.clone().requires_grad_(), p2, refine=True)
+    with torch.no_grad():
+        F, cov = fundamental_with_covariance(p1.clone().requires_grad_(), p2, refine=True, iterations=2)
+    assert F.shape == (1, 3, 3) and cov.shape == (1, 9, 9)
+
+
+def test_empty_batch():
+    """B = 0 gives empty results (torch.func.vmap cannot map over it: this used to raise IndexError)."""
+    p = torch.zeros(0, 10, 2, dtype=torch.float64)
+    F, cov = fundamental_with_covariance(p, p)
+    assert F.shape == (0, 3, 3) and cov.shape == (0, 9, 9)
+    ep = epipoles_with_covariance(F, cov)
+    assert [tuple(x.shape) for x in ep] == [(0, 2), (0, 2, 2), (0, 2), (0, 2, 2)]
+    sp = epipoles_on_sphere_with_covariance(F, cov)
+    assert sp.e1.shape == (0, 3) and sp.cov_e1.shape == (0, 2, 2)

@@ -248,3 +248,55 @@ def test_bad_input():
         essential_from_fundamental_with_covariance(E, C, s.K1, torch.eye(4))
     with pytest.raises(ValueError, match="'cov_F' has non-finite"):
         essential_from_fundamental_with_covariance(E, C * float("nan"), s.K1, s.K2)
+
+
+def test_intrinsics_are_checked():
+    """A NaN in K used to give a wrong pose silently (cheirality counted no point for any
+    candidate and took the first); a singular K NaN E and cov_E."""
+    s = scene(0)
+    p1, p2 = s.points1[None], s.points2[None]
+    E = (s.K2.T @ fundamental_8point(p1, p2) @ s.K1)
+    C = torch.zeros(1, 9, 9, dtype=torch.float64)
+    nan = s.K1.clone()
+    nan[0, 0] = float("nan")
+    singular = s.K1.clone()
+    singular[2] = 0
+    for call in (lambda K: relative_pose(E, p1, p2, K, s.K2), lambda K: motion_with_covariance(E, C, p1, p2, K, s.K2),
+                 lambda K: essential_from_fundamental_with_covariance(E, C, K, s.K2)):
+        with pytest.raises(ValueError, match="'K1' has non-finite values"):
+            call(nan)
+        with pytest.raises(ValueError, match="'K1' is singular at batch index 0"):
+            call(singular)
+        with pytest.raises(TypeError, match="'K1' must have dtype torch.float64, got torch.float32"):
+            call(s.K1.float())
+        with pytest.raises(ValueError, match=r"'K1' must have shape \(3, 3\) or \(B, 3, 3\) with B = 1"):
+            call(s.K1.expand(2, 3, 3))
+
+
+@pytest.mark.parametrize("scale", [1e-12, 1e12])
+def test_pose_at_any_scale_of_E_in_float32(scale):
+    """The candidates do not depend on E's scale; their squares used to overflow or underflow in
+    float32 (R off by 0.99 at 1e12, not a rotation at 1e-12). cov_E scales with E², and the
+    pose's covariances come out the same."""
+    s = scene(0)
+    p1, p2 = s.points1[None].float(), s.points2[None].float()
+    F, cov_F = fundamental_with_covariance(p1, p2, sigma=0.5)
+    E, cov_E = essential_from_fundamental_with_covariance(F, cov_F, s.K1.float(), s.K2.float())
+    K1, K2 = s.K1.float(), s.K2.float()
+    ref = motion_with_covariance(E, cov_E, p1, p2, K1, K2)
+    pose = motion_with_covariance(scale * E, scale**2 * cov_E, p1, p2, K1, K2)
+    torch.testing.assert_close(pose.R[0], s.R.float(), atol=1e-5, rtol=0)
+    for a, b in zip(pose, ref):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5 * float(b.abs().max()))
+    R, t = relative_pose(1e20 * E, p1, p2, K1, K2)
+    torch.testing.assert_close(R[0], s.R.float(), atol=1e-5, rtol=0)
+
+
+def test_empty_batch():
+    """B = 0 gives empty results (torch.func.vmap cannot map over it: this used to raise IndexError)."""
+    s = scene(0)
+    E, C, p = torch.zeros(0, 3, 3, dtype=torch.float64), torch.zeros(0, 9, 9, dtype=torch.float64), torch.zeros(0, 5, 2, dtype=torch.float64)
+    R, t = relative_pose(E, p, p, s.K1, s.K2)
+    assert R.shape == (0, 3, 3) and t.shape == (0, 3)
+    pose = motion_with_covariance(E, C, p, p, s.K1, s.K2)
+    assert [tuple(x.shape) for x in pose] == [(0, 3, 3), (0, 3), (0, 9, 9), (0, 3, 3), (0, 9, 3)]

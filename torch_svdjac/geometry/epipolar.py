@@ -6,6 +6,8 @@ differentiable and ``torch.func.jacrev`` gives its Jacobian with respect to the 
 """
 from __future__ import annotations
 
+import math
+import numbers
 from typing import NamedTuple, Optional, Tuple
 
 import torch
@@ -166,9 +168,18 @@ def fundamental_with_covariance(
         (torch.Size([1, 3, 3]), torch.Size([1, 9, 9]))
     """
     _check_points(points1, points2, weights, "fundamental_with_covariance")
+    _check_sigma(sigma, "fundamental_with_covariance")
     B, N, _ = points1.shape
+    if B == 0:  # torch.func.vmap does not map over an empty batch
+        return _empty(points1, 0, 3, 3), _empty(points1, 0, 9, 9)
 
     if refine:  # per problem: the Levenberg–Marquardt loop is data-dependent
+        inputs = (points1, points2) + (() if weights is None else (weights,))
+        if torch.is_grad_enabled() and any(t.requires_grad for t in inputs):
+            raise NotImplementedError(
+                "fundamental_with_covariance(): refine=True gives no gradients (its F and cov_F are "
+                "computed as constants); use refine=False, or call it under torch.no_grad()"
+            )
         ws = weights.unbind(0) if weights is not None else [None] * B
         out = [_refined_with_jacobian(p1, p2, w, iterations) for p1, p2, w in zip(points1, points2, ws)]
         F = torch.stack([o[0] for o in out])
@@ -280,6 +291,23 @@ def _null_vectors(Fflat: Tensor) -> Tuple[Tensor, Tensor]:
     return Vh[2], U[:, 2]
 
 
+def _check_sigma(sigma, op: str) -> None:
+    """sigma: a finite real >= 0 (a Python number or a 0-dim floating tensor)."""
+    if isinstance(sigma, Tensor) and sigma.dim() == 0 and sigma.is_floating_point():
+        value = float(sigma.detach())
+    elif isinstance(sigma, numbers.Real) and not isinstance(sigma, bool):
+        value = float(sigma)
+    else:
+        raise TypeError(f"{op}(): argument 'sigma' must be a real number, got {type(sigma).__name__}")
+    if not (math.isfinite(value) and value >= 0):
+        raise ValueError(f"{op}(): argument 'sigma' must be finite and >= 0, got {value!r}")
+
+
+def _empty(like: Tensor, *shape: int) -> Tensor:
+    """Zeros of an empty batch, attached to like's graph (so that backward through them runs)."""
+    return like.sum() * like.new_zeros(shape)
+
+
 def _check_finite(t: Tensor, name: str, op: str) -> None:
     bad = ~torch.isfinite(t).flatten(1).all(1)
     if bool(bad.any()):
@@ -293,6 +321,21 @@ def _check_F(F: Tensor, cov_F: Tensor, op: str, names=("F", "cov_F")) -> None:
         raise ValueError(f"{op}(): argument '{names[1]}' must have shape (B, 9, 9), got {tuple(getattr(cov_F, 'shape', ()))}")
     _check_finite(F, names[0], op)
     _check_finite(cov_F, names[1], op)
+    zero = (F.detach() == 0).flatten(1).all(1)
+    if bool(zero.any()):
+        raise ValueError(f"{op}(): argument '{names[0]}' is zero at batch index {int(zero.nonzero()[0, 0])}")
+
+
+def _check_rank2(F: Tensor, op: str) -> None:
+    """The epipoles need F's rank-2 part: s_2 well above rounding relative to s_1."""
+    if F.shape[0] == 0:
+        return
+    S = torch.linalg.svdvals(F.detach())
+    low = ~(S[:, 1] > 1e3 * torch.finfo(F.dtype).eps * S[:, 0])
+    if bool(low.any()):
+        i = int(low.nonzero()[0, 0])
+        raise ValueError(f"{op}(): argument 'F' has rank below 2 at batch index {i} (singular values "
+                         f"{[float(x) for x in S[i]]}): its epipoles are not defined")
 
 
 def epipoles_with_covariance(F: Tensor, cov_F: Tensor) -> Epipoles:
@@ -309,6 +352,9 @@ def epipoles_with_covariance(F: Tensor, cov_F: Tensor) -> Epipoles:
         ([526.0, 402.0], [458.1, 384.1])
     """
     _check_F(F, cov_F, "epipoles_with_covariance")
+    _check_rank2(F, "epipoles_with_covariance")
+    if F.shape[0] == 0:  # torch.func.vmap does not map over an empty batch
+        return Epipoles(_empty(F, 0, 2), _empty(F, 0, 2, 2), _empty(F, 0, 2), _empty(F, 0, 2, 2))
 
     def pixels(Fflat):
         e1, e2 = _null_vectors(Fflat)
@@ -341,6 +387,7 @@ def epipoles_on_sphere_with_covariance(F: Tensor, cov_F: Tensor) -> SphereEpipol
         [1.0, 0.0, 0.0]
     """
     _check_F(F, cov_F, "epipoles_on_sphere_with_covariance")
+    _check_rank2(F, "epipoles_on_sphere_with_covariance")
 
     def unit(Fflat):
         def fix(e):  # sign gauge: the largest-magnitude coordinate positive

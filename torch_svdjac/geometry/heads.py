@@ -17,7 +17,7 @@ from typing import Optional, Tuple
 import torch  # noqa: F401  (doctests)
 from torch import Tensor, nn
 
-from .epipolar import Epipoles, epipoles_with_covariance, fundamental_with_covariance
+from .epipolar import Epipoles, _check_sigma, epipoles_with_covariance, fundamental_with_covariance
 from .pose import RelativePose, essential_from_fundamental_with_covariance, motion_with_covariance
 
 __all__ = ["EpipoleCovarianceHead", "FundamentalCovarianceHead", "RelativePoseCovarianceHead"]
@@ -40,6 +40,7 @@ class FundamentalCovarianceHead(nn.Module):
 
     def __init__(self, sigma: float = 1.0):
         super().__init__()
+        _check_sigma(sigma, "FundamentalCovarianceHead")
         self.sigma = float(sigma)
 
     def forward(self, points1: Tensor, points2: Tensor, weights: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:

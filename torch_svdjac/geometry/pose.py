@@ -14,7 +14,7 @@ import torch
 from torch import Tensor
 
 from ..linalg import svd
-from .epipolar import _check_F, _check_finite, normalize_fundamental
+from .epipolar import _check_F, _check_finite, _empty, normalize_fundamental
 from .scenes import skew
 
 __all__ = [
@@ -65,14 +65,31 @@ def essential_from_fundamental_with_covariance(F: Tensor, cov_F: Tensor, K1: Ten
         [1.0, 1.0, 0.0]
     """
     _check_F(F, cov_F, "essential_from_fundamental_with_covariance")
-    for name, K in (("K1", K1), ("K2", K2)):
-        if K.shape[-2:] != (3, 3) or K.dim() not in (2, 3):
-            raise ValueError(f"essential_from_fundamental_with_covariance(): argument '{name}' must have shape (3, 3) or (B, 3, 3), got {tuple(K.shape)}")
-    K1, K2 = (K.expand(F.shape[0], 3, 3) for K in (K1, K2))
+    K1, K2 = (_check_K(K, name, F, "essential_from_fundamental_with_covariance") for name, K in (("K1", K1), ("K2", K2)))
     Fflat = F.flatten(-2)
     E = torch.func.vmap(_essential)(Fflat, K1, K2)
     J = torch.func.vmap(torch.func.jacrev(_essential))(Fflat, K1, K2)
     return E.reshape(-1, 3, 3), J @ cov_F @ J.mT
+
+
+def _check_K(K, name: str, like: Tensor, op: str) -> Tensor:
+    """K (3, 3) or (B, 3, 3) with B = like.shape[0], like's dtype, finite and invertible;
+    returns it expanded to (B, 3, 3)."""
+    if not isinstance(K, Tensor):
+        raise TypeError(f"{op}(): argument '{name}' must be a tensor, got {type(K).__name__}")
+    B = like.shape[0]
+    if K.dim() not in (2, 3) or K.shape[-2:] != (3, 3) or (K.dim() == 3 and K.shape[0] != B):
+        raise ValueError(f"{op}(): argument '{name}' must have shape (3, 3) or (B, 3, 3) with B = {B}, got {tuple(K.shape)}")
+    if K.dtype != like.dtype:
+        raise TypeError(f"{op}(): argument '{name}' must have dtype {like.dtype}, got {K.dtype}")
+    K = K.expand(B, 3, 3)
+    _check_finite(K, name, op)
+    if B > 0:
+        S = torch.linalg.svdvals(K.detach())
+        low = ~(S[:, 2] > 1e3 * torch.finfo(K.dtype).eps * S[:, 0])
+        if bool(low.any()):
+            raise ValueError(f"{op}(): argument '{name}' is singular at batch index {int(low.nonzero()[0, 0])}")
+    return K
 
 
 def _cofactor(E: Tensor) -> Tensor:
@@ -82,6 +99,8 @@ def _cofactor(E: Tensor) -> Tensor:
 
 
 def _unit(x: Tensor) -> Tensor:
+    # scaled by a constant first, so that the squares in the norm neither overflow nor underflow
+    x = x / x.detach().abs().amax().clamp_min(torch.finfo(x.dtype).tiny)
     return x / x.norm().clamp_min(torch.finfo(x.dtype).tiny)
 
 
@@ -111,6 +130,7 @@ def _candidates(Eflat: Tensor) -> Tensor:
     tx = skew(t)
     M = E + tx @ E @ skew(v3).mT
     M = M - torch.outer(t, t @ M)  # drop the σ₃ u₃v₃ᵀ part of a full-rank E
+    M = M / M.detach().abs().amax().clamp_min(torch.finfo(M.dtype).tiny)  # a constant scale, as in _unit
     Rw = ((2.0**0.5) * (tx @ M) / M.norm().clamp_min(torch.finfo(M.dtype).tiny)).flatten()
     tv = torch.outer(t, v3).flatten()
     return torch.stack([torch.cat([Rw + tv, t]), torch.cat([Rw + tv, -t]),
@@ -168,8 +188,11 @@ def relative_pose(E: Tensor, points1: Tensor, points2: Tensor, K1: Tensor, K2: T
         (True, True)
     """
     _check_pose_inputs(E, points1, points2, "relative_pose")
-    K1, K2 = (K.expand(E.shape[0], 3, 3) for K in (K1, K2))
+    K1, K2 = (_check_K(K, name, E, "relative_pose") for name, K in (("K1", K1), ("K2", K2)))
+    if E.shape[0] == 0:  # torch.func.vmap does not map over an empty batch
+        return _empty(E, 0, 3, 3), _empty(E, 0, 3)
     Eflat = E.flatten(-2)
+    Eflat = Eflat / Eflat.detach().abs().amax(-1, keepdim=True)  # a constant scale: the norm cannot overflow
     Eflat = (2.0**0.5) * Eflat / Eflat.norm(dim=-1, keepdim=True)
     candidates = torch.func.vmap(_candidates)(Eflat)
     y = candidates[torch.arange(E.shape[0]), _chosen(candidates, points1, points2, K1, K2)]
@@ -188,6 +211,8 @@ def _check_pose_inputs(E, points1, points2, op):
         raise ValueError(f"{op}(): cheirality needs at least one correspondence")
     for name, t in (("E", E), ("points1", points1), ("points2", points2)):
         _check_finite(t, name, op)
+    if E.shape[0] == 0:
+        return
     # the pose needs the rank-2 part of E: s_2 well above rounding relative to s_1
     S = torch.linalg.svdvals(E.detach())
     low = S[:, 1] <= 1e3 * torch.finfo(E.dtype).eps * S[:, 0]
@@ -204,7 +229,8 @@ def motion_with_covariance(E: Tensor, cov_E: Tensor, points1: Tensor, points2: T
     The four candidates (U W Vᵀ or U Wᵀ Vᵀ, ±U[:, 2]) are scored by cheirality — the number of
     correspondences triangulated in front of both cameras — and the covariances propagate
     ``Λ_E`` through the SVD along the chosen candidate. Finite at exact essential matrices.
-    ``E`` is expected in the gauge of :func:`essential_from_fundamental_with_covariance`.
+    ``E`` may have any scale (the pose does not depend on it; ``cov_E`` is the covariance of
+    this ``E``), e.g. the gauge of :func:`essential_from_fundamental_with_covariance`.
 
     Args:
         E: ``(B, 3, 3)``; cov_E: ``(B, 9, 9)``; points1, points2: ``(B, N, 2)`` pixels;
@@ -224,14 +250,20 @@ def motion_with_covariance(E: Tensor, cov_E: Tensor, points1: Tensor, points2: T
     """
     _check_F(E, cov_E, "motion_with_covariance", names=("E", "cov_E"))
     _check_pose_inputs(E, points1, points2, "motion_with_covariance")
-    K1, K2 = (K.expand(E.shape[0], 3, 3) for K in (K1, K2))
-    Eflat = E.flatten(-2)
+    K1, K2 = (_check_K(K, name, E, "motion_with_covariance") for name, K in (("K1", K1), ("K2", K2)))
+    B = E.shape[0]
+    if B == 0:  # torch.func.vmap does not map over an empty batch
+        return RelativePose(_empty(E, 0, 3, 3), _empty(E, 0, 3), _empty(E, 0, 9, 9), _empty(E, 0, 3, 3), _empty(E, 0, 9, 3))
+    # The candidates do not depend on E's scale: E / c for a constant c = max |E| keeps their
+    # intermediate squares in range, and their Jacobian with respect to E is J / c.
+    c = E.detach().abs().amax((-2, -1)).reshape(B, 1)
+    Eflat = E.flatten(-2) / c
     # one evaluation of the candidates gives their values (as jacrev's aux) and Jacobians
     J, candidates = torch.func.vmap(torch.func.jacrev(_candidates_twice, has_aux=True))(Eflat)
     idx = _chosen(candidates, points1, points2, K1, K2)
-    rows = torch.arange(E.shape[0])
+    rows = torch.arange(B)
     y = candidates[rows, idx]
-    J = J[rows, idx]  # (B, 12, 9)
+    J = J[rows, idx] / c[..., None]  # (B, 12, 9)
     C = J @ cov_E @ J.mT
     return RelativePose(y[:, :9].reshape(-1, 3, 3), y[:, 9:], C[:, :9, :9], C[:, 9:, 9:], C[:, :9, 9:])
 
