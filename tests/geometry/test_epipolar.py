@@ -193,3 +193,27 @@ def test_empty_batch():
     assert [tuple(x.shape) for x in ep] == [(0, 2), (0, 2, 2), (0, 2), (0, 2, 2)]
     sp = epipoles_on_sphere_with_covariance(F, cov)
     assert sp.e1.shape == (0, 3) and sp.cov_e1.shape == (0, 2, 2)
+
+
+def test_degenerate_correspondences_are_refused():
+    """Fewer than 8 distinct correspondences, too few non-zero weights, or coinciding points
+    leave F undetermined: a clear error (they gave an arbitrary F with a tiny covariance)."""
+    s = scene(20)
+    p1, p2 = s.points1[None], s.points2[None]
+    repeated = torch.tensor([0, 1, 2, 3, 4, 5, 6, 6, 6, 6])
+    weights = torch.ones(1, 20, dtype=torch.float64)
+    weights[0, 7:] = 0
+    for call in (lambda: fundamental_8point(p1[:, repeated], p2[:, repeated]),
+                 lambda: fundamental_with_covariance(p1[:, repeated], p2[:, repeated]),
+                 lambda: fundamental_8point(p1, p2, weights),
+                 lambda: fundamental_8point(p1, p2, torch.zeros_like(weights))):
+        with pytest.raises(ValueError, match="degenerate at batch index 0"):
+            call()
+    with pytest.raises(ValueError, match="all points of an image coincide at batch index 0"):
+        fundamental_8point(p1, torch.ones_like(p2))
+    weights[0, 7] = 1  # eight non-zero weights suffice
+    torch.testing.assert_close(fundamental_8point(p1, p2, weights)[0], s.F, atol=1e-9, rtol=0)
+    with pytest.raises(TypeError, match="'weights' must be a tensor of dtype torch.float64, got list"):
+        fundamental_8point(p1, p2, [1.0] * 20)
+    with pytest.raises(TypeError, match="differ in dtype"):
+        fundamental_8point(p1, p2.float())

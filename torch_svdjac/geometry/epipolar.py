@@ -38,10 +38,37 @@ def _check_points(points1, points2, weights, op: str) -> None:
         )
     if points1.shape[1] < 8:
         raise ValueError(f"{op}(): the 8-point algorithm needs at least 8 correspondences, got {points1.shape[1]}")
-    if weights is not None and weights.shape != points1.shape[:2]:
-        raise ValueError(f"{op}(): argument 'weights' must have shape (B, N) = {tuple(points1.shape[:2])}, got {tuple(weights.shape)}")
+    if points2.dtype != points1.dtype:
+        raise TypeError(f"{op}(): arguments 'points1' ({points1.dtype}) and 'points2' ({points2.dtype}) differ in dtype")
+    if weights is not None:
+        if not isinstance(weights, Tensor):
+            raise TypeError(f"{op}(): argument 'weights' must be a tensor of dtype {points1.dtype}, got {type(weights).__name__}")
+        if weights.shape != points1.shape[:2]:
+            raise ValueError(f"{op}(): argument 'weights' must have shape (B, N) = {tuple(points1.shape[:2])}, got {tuple(weights.shape)}")
+        if weights.dtype != points1.dtype:
+            raise TypeError(f"{op}(): argument 'weights' must be a tensor of dtype {points1.dtype}, got {weights.dtype}")
     for name, p in (("points1", points1), ("points2", points2)):
         _check_finite(p, name, op)
+    if weights is not None:
+        _check_finite(weights, "weights", op)
+    if points1.shape[0] == 0:
+        return
+    # F is determined only if the design matrix has rank 8: at least 8 correspondences in
+    # general position (not fewer distinct ones, not all on a line or in too few with weight)
+    with torch.no_grad():
+        spread = (points1 - points1.mean(-2, keepdim=True)).abs().amax((-2, -1)).minimum(
+            (points2 - points2.mean(-2, keepdim=True)).abs().amax((-2, -1)))
+        flat = ~(spread > 0)
+        if bool(flat.any()):
+            raise ValueError(f"{op}(): all points of an image coincide at batch index {int(flat.nonzero()[0, 0])}")
+        S = torch.linalg.svdvals(_design(points1, points2, weights)[0])
+        low = ~(S[:, 7] > 1e3 * torch.finfo(S.dtype).eps * S[:, 0])
+        if bool(low.any()):
+            raise ValueError(
+                f"{op}(): the correspondences are degenerate at batch index {int(low.nonzero()[0, 0])} (the design "
+                "matrix has rank below 8: fewer than 8 distinct correspondences with non-zero weight, or a "
+                "degenerate configuration): F is not determined"
+            )
 
 
 def _normalizing_transform(points: Tensor) -> Tensor:
@@ -103,14 +130,20 @@ def fundamental_8point(points1: Tensor, points2: Tensor, weights: Optional[Tenso
     return _eight_point(points1, points2, weights)
 
 
-def _eight_point(points1: Tensor, points2: Tensor, weights: Optional[Tensor]) -> Tensor:
-    """fundamental_8point without the argument checks (so that torch.func.vmap can map it)."""
+def _design(points1: Tensor, points2: Tensor, weights: Optional[Tensor]) -> Tuple[Tensor, Tensor, Tensor]:
+    """The (weighted) design matrix A (..., N, 9) in Hartley-normalised coordinates, and T1, T2."""
     T1, T2 = _normalizing_transform(points1), _normalizing_transform(points2)
     x1 = _homogeneous(points1) @ T1.mT
     x2 = _homogeneous(points2) @ T2.mT
     A = (x2.unsqueeze(-1) * x1.unsqueeze(-2)).flatten(-2)  # rows kron(x2, x1): x2ᵀ F x1 = A vec(F)
     if weights is not None:
         A = A * weights.unsqueeze(-1)
+    return A, T1, T2
+
+
+def _eight_point(points1: Tensor, points2: Tensor, weights: Optional[Tensor]) -> Tensor:
+    """fundamental_8point without the argument checks (so that torch.func.vmap can map it)."""
+    A, T1, T2 = _design(points1, points2, weights)
     Fn = _rank2(_null_vector(A).reshape(*A.shape[:-2], 3, 3))
     return normalize_fundamental(T2.mT @ Fn @ T1)
 
