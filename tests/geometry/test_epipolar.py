@@ -217,3 +217,5 @@ def test_degenerate_correspondences_are_refused():
         fundamental_8point(p1, p2, [1.0] * 20)
     with pytest.raises(TypeError, match="differ in dtype"):
         fundamental_8point(p1, p2.float())
+    with pytest.raises(TypeError, match="'points1' must be a float32 or float64 tensor, got torch.float16"):
+        fundamental_8point(p1.half(), p2.half())

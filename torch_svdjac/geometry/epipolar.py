@@ -28,8 +28,9 @@ __all__ = [
 
 def _check_points(points1, points2, weights, op: str) -> None:
     for name, p in (("points1", points1), ("points2", points2)):
-        if not isinstance(p, Tensor) or not p.is_floating_point():
-            raise TypeError(f"{op}(): argument '{name}' must be a floating-point tensor")
+        if not isinstance(p, Tensor) or p.dtype not in (torch.float32, torch.float64):
+            got = p.dtype if isinstance(p, Tensor) else type(p).__name__
+            raise TypeError(f"{op}(): argument '{name}' must be a float32 or float64 tensor, got {got}")
         if p.dim() != 3 or p.shape[-1] != 2:
             raise ValueError(f"{op}(): argument '{name}' must have shape (B, N, 2), got {tuple(p.shape)}")
     if points1.shape != points2.shape:
