@@ -79,6 +79,17 @@ def test_bad_step(step, error):
         torch_svdjac.finite_difference_jacobian(torch.eye(3, dtype=torch.float64), step=step)
 
 
+def test_step_below_the_resolution_of_A():
+    """A step lost in rounding (A ± h == A) used to return an all-zero Jacobian."""
+    A = torch.eye(3, dtype=torch.float64).expand(2, 3, 3).clone()
+    A[1] *= 1e10
+    with pytest.raises(ValueError, match=r"argument 'step' \(1e-300\) is below the resolution of A"):
+        torch_svdjac.finite_difference_jacobian(A[0], step=1e-300)
+    with pytest.raises(ValueError, match="at batch index 1"):
+        torch_svdjac.finite_difference_jacobian(A, step=1e-7)
+    assert torch_svdjac.finite_difference_jacobian(A[0], step=1e-7).dS.abs().max() > 0.5
+
+
 @pytest.mark.parametrize("full", ["no", 1, None])
 def test_full_matrices_must_be_a_bool(full):
     """As torch.linalg.svd: a string used to count as True."""

@@ -185,6 +185,12 @@ def finite_difference_jacobian(A: Tensor, *, step: Optional[float] = None) -> SV
         for a, u, s, vh in zip(*flat):
             smax = float(s[0]) if K else 0.0
             h = step if step is not None else torch.finfo(A.dtype).eps ** (1 / 3) * (smax if smax > 0 else 1.0)
+            if step is not None and a.numel() and not h > 4 * torch.finfo(A.dtype).eps * float(a.abs().max()):
+                where = f" at batch index {len(out['dS'])}" if batch else ""
+                raise ValueError(
+                    f"finite_difference_jacobian(): argument 'step' ({step!r}) is below the resolution of A "
+                    f"(max |A| = {float(a.abs().max())!r}{where}): A ± step rounds to A"
+                )
             perturbed = torch.cat([a + h * eye, a - h * eye])  # (2 M N, M, N)
             Up, Sp, Vhp = align_svd(*svd(perturbed), u, s, vh, tol=h)
             diff = [(x[: M * N] - x[M * N :]) / (2 * h) for x in (Up, Sp, Vhp)]  # leading (i, j)
