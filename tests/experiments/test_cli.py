@@ -1,6 +1,9 @@
 """The experiments CLI in a tiny mode: files written, numbers in range."""
 import csv
 
+import pytest
+
+from torch_svdjac.experiments import __main__ as cli
 from torch_svdjac.experiments.__main__ import main
 
 
@@ -55,3 +58,66 @@ def test_bad_arguments(capsys):
     for argv in (["--trials", "3"], ["--sigmas", "a,b"], ["--sigmas", "-1"], ["nonsense"]):
         with pytest.raises(SystemExit):
             main(argv + ["--no-progress"])
+
+
+@pytest.fixture
+def no_runs(monkeypatch):
+    """Every experiment's run() replaced by a recorder: arguments must be rejected before any work."""
+    calls = []
+
+    def run(sigmas, trials, seed, out, progress):
+        calls.append(sigmas)
+        return {}
+
+    for module in cli.EXPERIMENTS.values():
+        monkeypatch.setattr(module, "run", run)
+        monkeypatch.setattr(module, "report", lambda result: "")
+    return calls
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["epipoles", "--sigmas", "inf"], "between 1e-06 and 100 pixels, got inf"),
+    (["selfcalib", "--sigmas", "nan"], "got nan"),
+    (["selfcalib", "--sigmas", "1e300"], "got 1e+300"),
+    (["epipoles", "--sigmas", "1e-300"], "got 1e-300"),
+    (["motion", "--sigmas", "0.5,101"], "got 101.0"),
+    (["selfcalib", "--sigmas", ""], "must be comma-separated numbers, got ''"),
+    (["selfcalib", "--sigmas", "0.5,,1"], "must be comma-separated numbers"),
+    (["epipoles", "--sigmas", "0"], "0 is no noise level for epipoles"),
+    (["motion", "--sigmas", "1e-300,0"], "got 1e-300"),
+    (["motion", "--sigmas", "0,1"], "0 is no noise level for motion"),
+    (["all", "--sigmas", "0.5,0"], "0 is no noise level for epipoles and motion"),
+])
+def test_bad_sigmas_rejected_up_front(no_runs, capsys, tmp_path, argv, message):
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv + ["--no-progress", "--out", str(tmp_path)])
+    assert exit_info.value.code == 2 and no_runs == []
+    err = capsys.readouterr().err
+    assert "argument --sigmas" in err and message in err, err
+
+
+def test_out_must_be_a_folder(no_runs, capsys, tmp_path):
+    existing = tmp_path / "report.txt"
+    existing.write_text("not a folder")
+    for out in (existing, existing / "sub"):
+        with pytest.raises(SystemExit):
+            main(["selfcalib", "--sigmas", "1", "--out", str(out), "--no-progress"])
+        assert no_runs == [] and f"{str(existing)!r} is an existing file" in capsys.readouterr().err
+    assert existing.read_text() == "not a folder"
+
+
+def test_good_sigmas_reach_the_experiments(no_runs, tmp_path):
+    """σ = 0 (noise-free) is selfcalib's and realpair's; 1e-6 and 100 px are the ends of the range."""
+    assert main(["selfcalib", "--sigmas", "0,1e-6,100", "--out", str(tmp_path / "new" / "dir"), "--no-progress"]) == 0
+    assert main(["realpair", "--sigmas", "0", "--out", str(tmp_path), "--no-progress"]) == 0
+    assert main(["motion", "--out", str(tmp_path), "--no-progress"]) == 0  # the mode's own sigmas
+    assert no_runs[:2] == [[0.0, 1e-6, 100.0], [0.0]] and no_runs[2] == cli.motion.FULL["sigmas"]
+
+
+def test_motion_too_noisy_for_a_covariance(capsys, tmp_path):
+    """At 100 px almost every trial picks a wrong pose candidate: an error message, not a traceback
+    from a covariance of too few samples."""
+    with pytest.raises(SystemExit) as exit_info:
+        main(["motion", "--sigmas", "100", "--trials", "10", "--out", str(tmp_path), "--no-progress"])
+    assert exit_info.value.code == 2
+    assert "trials picked the right pose candidate, fewer than the 4 a covariance needs" in capsys.readouterr().err

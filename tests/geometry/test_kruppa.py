@@ -100,3 +100,100 @@ def test_bad_input():
         kruppa_residuals(F, torch.eye(4))
     with pytest.raises(ValueError, match="argument 'K' must be a finite invertible"):
         make_scene(K=torch.zeros(3, 3))
+
+
+def three_fs(seed=0):
+    return torch.stack([make_scene(n_points=12, generator=torch.Generator().manual_seed(10 * seed + i)).F for i in range(3)])
+
+
+NAN33 = torch.full((3, 3), float("nan"), dtype=torch.float64)
+K800 = make_scene().K1
+BAD_KRUPPA = {  # name -> (F from the three F's, K, exception, message)
+    "F zero": (lambda F: torch.stack([F[0], torch.zeros_like(F[0]), F[2]]), K800, ValueError,
+               "argument 'F' is zero at batch index 1"),
+    "F NaN": (lambda F: torch.stack([F[0], F[1], NAN33]), K800, ValueError,
+              "argument 'F' has non-finite values at batch index 2"),
+    "K NaN": (lambda F: F, NAN33, ValueError, "argument 'K' has non-finite values"),
+    "K NaN batched": (lambda F: F, torch.stack([K800, NAN33, K800]), ValueError,
+                      "argument 'K' has non-finite values at batch index 1"),
+    "K zero": (lambda F: F, torch.zeros(3, 3, dtype=torch.float64), ValueError, "argument 'K' is zero"),
+    "K singular": (lambda F: F, torch.diag(torch.tensor([800.0, 0.0, 1.0], dtype=torch.float64)), ValueError,
+                   "argument 'K' is singular"),
+    "K singular batched": (lambda F: F, torch.stack([K800, K800, torch.tensor([[800.0, 0, 320], [1600, 0, 640], [0, 0, 1]],
+                                                                              dtype=torch.float64)]),
+                           ValueError, "argument 'K' is singular at batch index 2"),
+    "dtypes differ": (lambda F: F, K800.float(), TypeError, "arguments 'F' .* and 'K' .* must have the same dtype"),
+    "F int": (lambda F: F.int(), K800.int(), TypeError, "argument 'F' must be a floating-point tensor"),
+    "K list": (lambda F: F, K800.tolist(), TypeError, "argument 'K' must be a floating-point tensor, got list"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_KRUPPA))
+def test_kruppa_residuals_rejects_bad_f_and_k(case):
+    make_F, K, error, message = BAD_KRUPPA[case]
+    with pytest.raises(error, match=message):
+        kruppa_residuals(make_F(three_fs()), K)
+
+
+def test_kruppa_residuals_extreme_scales():
+    """Invariant to the scales of F and K, also where |F|² underflows or K Kᵀ overflows."""
+    F = three_fs(1)
+    wrong = K800.clone()
+    wrong[0, 0] *= 1.1
+    ref = kruppa_residuals(F, wrong)
+    assert float(ref.abs().max()) > 1e-6
+    for f, k in ((1e-300, 1.0), (1e300, 1e250), (1.0, 1e-200)):
+        got = kruppa_residuals(f * F, k * wrong)
+        torch.testing.assert_close(got, ref, atol=1e-12, rtol=1e-9)
+
+
+def _nan_cov():
+    cov = torch.zeros(1, 3, 9, 9, dtype=torch.float64)
+    cov[0, 1, 4, 4] = float("nan")
+    return cov
+
+
+BAD_SELFCAL = {  # name -> (keyword arguments over Fs = three F's, cov_Fs = None, image_size = (640, 480); exception; message)
+    "cov_Fs NaN": (dict(cov_Fs=_nan_cov()), ValueError, r"argument 'cov_Fs' has non-finite values at batch index \(0, 1\)"),
+    "cov_Fs float32": (dict(cov_Fs=torch.zeros(1, 3, 9, 9)), TypeError, "arguments 'Fs' .* and 'cov_Fs' .* must have the same dtype"),
+    "Fs zero": (dict(Fs=lambda Fs: torch.cat([Fs[:, :2], torch.zeros(1, 1, 3, 3, dtype=torch.float64)], 1)), ValueError,
+                r"argument 'Fs' is zero at batch index \(0, 2\)"),
+    "Fs int": (dict(Fs=lambda Fs: Fs.int()), TypeError, "argument 'Fs' must be a floating-point tensor"),
+    "init NaN": (dict(init=NAN33), ValueError, "argument 'init' has non-finite values"),
+    "init (4, 4)": (dict(init=torch.eye(4, dtype=torch.float64)), ValueError, r"argument 'init' must have shape \(3, 3\) or \(B, 3, 3\)"),
+    "init wrong B": (dict(init=torch.eye(3, dtype=torch.float64).expand(2, 3, 3)), ValueError, r"argument 'init' must have shape"),
+    "init negative f": (dict(init=-K800), ValueError, "argument 'init' must have positive focal lengths"),
+    "width zero": (dict(image_size=(0, 480)), ValueError, "argument 'image_size' must be two finite positive numbers"),
+    "width negative": (dict(image_size=(-640, 480)), ValueError, "argument 'image_size' must be two finite positive numbers"),
+    "height inf": (dict(image_size=(640, float("inf"))), ValueError, "argument 'image_size' must be two finite positive numbers"),
+    "height NaN": (dict(image_size=(640, float("nan"))), ValueError, "argument 'image_size' must be two finite positive numbers"),
+    "image_size scalar": (dict(image_size=640), TypeError, "argument 'image_size' must be a pair"),
+    "iterations negative": (dict(iterations=-1), ValueError, "argument 'iterations' must be >= 0, got -1"),
+    "iterations bool": (dict(iterations=True), TypeError, "argument 'iterations' must be an int, got bool"),
+    "iterations float": (dict(iterations=2.0), TypeError, "argument 'iterations' must be an int, got float"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_SELFCAL))
+def test_self_calibrate_rejects_bad_input(case):
+    kwargs, error, message = BAD_SELFCAL[case]
+    kwargs = {"cov_Fs": None, "image_size": (640, 480), **kwargs}
+    Fs = three_fs()[None]
+    Fs = kwargs.pop("Fs", lambda F: F)(Fs)
+    with pytest.raises(error, match=message):
+        self_calibrate(Fs, kwargs.pop("cov_Fs"), **kwargs)
+
+
+def test_self_calibrate_zero_iterations_float32_init():
+    """Zero iterations: the start comes back; a float32 init is taken in Fs's dtype."""
+    K0 = self_calibrate(three_fs()[None], image_size=(640, 480), init=K800.float(), iterations=0)
+    assert K0.dtype == torch.float64 and float(K0[0, 0, 0]) == 800.0
+
+
+def test_self_calibrate_refuses_a_non_finite_start():
+    """F = diag(1, 1, 0) with K = I: ρ2 is 0/0, every step would be refused and the start returned."""
+    from torch_svdjac.geometry.scenes import skew
+
+    Fs = torch.stack([skew(torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)), three_fs()[0]])[None]
+    with pytest.raises(ValueError, match="the Kruppa residuals of problem 0 are not finite at the starting intrinsics"):
+        self_calibrate(Fs, image_size=(640, 480), init=torch.eye(3, dtype=torch.float64))

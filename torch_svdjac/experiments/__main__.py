@@ -16,8 +16,37 @@ import time
 from pathlib import Path
 
 from . import epipoles, motion, realpair, selfcalib
+from ._io import SettingsError
 
 EXPERIMENTS = {"epipoles": epipoles, "motion": motion, "selfcalib": selfcalib, "realpair": realpair}
+# --sigmas: beyond 100 px (a sixth of the 640-pixel image width) the correspondences carry no
+# geometry; below 1e-6 px the noise nears float64 rounding of the pixels, and far below the
+# covariances (σ² times a small matrix) underflow to zero. σ = 0 is selfcalib's noise-free check;
+# epipoles and motion compare covariances, which are zero there (realpair ignores --sigmas).
+SIGMA_RANGE = (1e-6, 100.0)
+NEED_NOISE = ("epipoles", "motion")
+
+
+def _sigmas(text: str):
+    """``--sigmas``: comma-separated numbers, each 0 or in SIGMA_RANGE (an argparse error otherwise)."""
+    try:
+        sigmas = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be comma-separated numbers, got {text!r}") from None
+    lo, hi = SIGMA_RANGE
+    for s in sigmas:
+        if not (s == 0 or lo <= s <= hi):
+            raise argparse.ArgumentTypeError(f"each noise level must be 0 or between {lo:g} and {hi:g} pixels, got {s!r}")
+    return sigmas
+
+
+def _out_dir(text: str) -> Path:
+    """``--out``: a folder, or a path that can become one (no existing file on the way)."""
+    path = Path(text)
+    existing = next((p for p in (path, *path.parents) if p.exists()), None)
+    if existing is not None and not existing.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} cannot be an output folder: {str(existing)!r} is an existing file")
+    return path
 
 
 def _progress(enabled: bool):
@@ -33,23 +62,25 @@ def main(argv=None) -> int:
     parser.add_argument("experiment", nargs="?", default="all", choices=[*EXPERIMENTS, "all"])
     parser.add_argument("--quick", action="store_true", help="reduced settings (minutes)")
     parser.add_argument("--trials", type=int, help="Monte-Carlo trials per noise level")
-    parser.add_argument("--sigmas", help="comma-separated noise levels in pixels (overrides the mode's)")
-    parser.add_argument("--out", type=Path, default=Path("svdjac-out"), help="output folder")
+    lo, hi = SIGMA_RANGE
+    parser.add_argument(
+        "--sigmas", type=_sigmas,
+        help=f"comma-separated noise levels in pixels (overrides the mode's), each between {lo:g} and {hi:g} "
+             f"(beyond {hi:g} px, a sixth of the 640-pixel image width, the correspondences carry no geometry; "
+             f"below {lo:g} px the noise nears float64 rounding, and far below the covariances underflow), "
+             "or 0 (noise-free: selfcalib and realpair only)")
+    parser.add_argument("--out", type=_out_dir, default="svdjac-out", help="output folder (not an existing file)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     if args.trials is not None and args.trials < 10:
         parser.error("--trials must be at least 10")
-    sigmas = None
-    if args.sigmas:
-        try:
-            sigmas = [float(x) for x in args.sigmas.split(",")]
-        except ValueError:
-            parser.error(f"--sigmas must be comma-separated numbers, got {args.sigmas!r}")
-        if any(not s >= 0 for s in sigmas):
-            parser.error("--sigmas must be non-negative")
-
+    sigmas = args.sigmas
     names = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]
+    if sigmas is not None and 0 in sigmas:
+        noisy = [name for name in names if name in NEED_NOISE]
+        if noisy:
+            parser.error(f"argument --sigmas: 0 is no noise level for {' and '.join(noisy)}: the covariances compared are zero there")
     progress = _progress(not args.no_progress)
     start = time.perf_counter()
     sections, timings = [], []
@@ -57,7 +88,11 @@ def main(argv=None) -> int:
         module = EXPERIMENTS[name]
         settings = module.QUICK if args.quick else module.FULL
         t0 = time.perf_counter()
-        result = module.run(sigmas or settings["sigmas"], args.trials or settings["trials"], args.seed, args.out, progress)
+        try:
+            result = module.run(sigmas if sigmas is not None else settings["sigmas"], args.trials or settings["trials"],
+                                args.seed, args.out, progress)
+        except SettingsError as e:
+            parser.error(str(e))
         timings.append(f"{name} {time.perf_counter() - t0:.0f} s")
         sections.append(module.report(result))
     mode = "quick" if args.quick else "full"

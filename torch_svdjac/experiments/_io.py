@@ -6,6 +6,11 @@ from pathlib import Path
 from typing import Dict, List
 
 
+class SettingsError(ValueError):
+    """Settings (``--sigmas``, ``--trials``) that an experiment finds unusable only while running it;
+    the CLI reports it as an error message, without a traceback."""
+
+
 def write_rows(rows: List[Dict], path: Path) -> None:
     """One CSV row per dict (the columns are the first row's keys); creates the folder."""
     path.parent.mkdir(parents=True, exist_ok=True)

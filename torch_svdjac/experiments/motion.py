@@ -26,11 +26,12 @@ from ..geometry import (
     rotation_vector_covariance,
 )
 from ..uncertainty import coverage
-from ._io import pyplot, write_rows
+from ._io import SettingsError, pyplot, write_rows
 
 QUICK = {"sigmas": [0.1, 0.5, 1.0, 1.5, 2.0], "trials": 200}
 FULL = {"sigmas": [round(0.1 * i, 1) for i in range(1, 21)], "trials": 1000}
 N_POINTS = 50
+MIN_KEPT = 4  # trials with the right candidate needed per noise level: a 3 × 3 covariance needs 4
 
 
 def run(sigmas: Sequence[float], trials: int, seed: int, out: Path, progress) -> Dict:
@@ -51,6 +52,11 @@ def run(sigmas: Sequence[float], trials: int, seed: int, out: Path, progress) ->
         # at large σ a few trials pick the wrong candidate (t flipped, or the twisted pair):
         # 90°+ errors that are failures of cheirality, not noise; counted and left out
         ok = ((ts @ pose.t[0]) > 0) & (omega.norm(dim=-1) < 0.5)
+        if int(ok.sum()) < MIN_KEPT:
+            raise SettingsError(
+                f"motion: at σ = {sigma:g} px only {int(ok.sum())} of {trials} trials picked the right pose candidate, "
+                f"fewer than the {MIN_KEPT} a covariance needs: use smaller --sigmas or more --trials"
+            )
         omega, ts = omega[ok], ts[ok]
         row: Dict = {"sigma": sigma, "wrong_branch": int((~ok).sum())}
         for name, x, cov in (("R", omega, cov_w), ("t", ts, pose.cov_t[0])):

@@ -11,12 +11,15 @@ through :func:`torch_svdjac.svd`, so ∂ρ/∂F — the paper's use of its Jacob
 """
 from __future__ import annotations
 
+import math
+import numbers
 from typing import Optional, Tuple
 
 import torch
 from torch import Tensor
 
 from ..linalg import svd
+from ..uncertainty import _check_int
 
 __all__ = ["kruppa_residuals", "self_calibrate"]
 
@@ -47,10 +50,48 @@ def _plausible(theta: Tensor, aspect: float) -> Tensor:
     return ((f > 0.05) & (f < 20)).all(-1) & ((c > lo) & (c < 2 * -lo)).all(-1) & torch.isfinite(theta).all(-1)
 
 
+def _check_float(x, name: str, op: str) -> None:
+    if not isinstance(x, Tensor):
+        raise TypeError(f"{op}(): argument '{name}' must be a floating-point tensor, got {type(x).__name__}")
+    if not x.is_floating_point():
+        raise TypeError(f"{op}(): argument '{name}' must be a floating-point tensor, got {x.dtype}")
+
+
+def _first_bad(bad: Tensor) -> str:
+    """The first True index of a boolean tensor of batch dims, as a string: '3' or '(1, 2)'."""
+    i = tuple(int(j) for j in bad.nonzero()[0])
+    return str(i[0]) if len(i) == 1 else f"({', '.join(map(str, i))})"
+
+
+def _check_finite(x: Tensor, name: str, op: str, batch_dims: int) -> None:
+    """ValueError naming the first batch index (of the leading ``batch_dims``) with a NaN or Inf."""
+    if batch_dims == 0:
+        if not bool(torch.isfinite(x).all()):
+            raise ValueError(f"{op}(): argument '{name}' has non-finite values")
+        return
+    bad = ~torch.isfinite(x).flatten(batch_dims).all(-1)
+    if bool(bad.any()):
+        raise ValueError(f"{op}(): argument '{name}' has non-finite values at batch index {_first_bad(bad)}")
+
+
+def _check_nonzero(x: Tensor, name: str, op: str) -> Tensor:
+    """The max-abs scale ``(*batch)`` of the (3, 3) matrices ``x``; ValueError if one is zero."""
+    scale = x.detach().abs().amax((-2, -1))
+    if bool((scale == 0).any()):
+        where = f" at batch index {_first_bad(scale == 0)}" if scale.dim() else ""
+        raise ValueError(f"{op}(): argument '{name}' is zero{where}")
+    return scale
+
+
 def kruppa_residuals(F: Tensor, K: Tensor) -> Tensor:
     r"""The simplified Kruppa residuals ``(B, 3)`` of fundamental matrices ``F (B, 3, 3)`` for
     intrinsics ``K (B, 3, 3)`` or ``(3, 3)`` (the same camera in both views). Zero for the true
-    K and a noise-free F; invariant to the scale of F.
+    K and a noise-free F; invariant to the scales of F and K.
+
+    Raises:
+        TypeError: ``F`` or ``K`` is not a floating-point tensor, or their dtypes differ.
+        ValueError: a wrong shape; non-finite entries; an F or K that is zero, or a K that is
+            singular (the message names the argument and the batch index).
 
     Example:
         >>> from torch_svdjac.geometry import make_scene
@@ -58,11 +99,29 @@ def kruppa_residuals(F: Tensor, K: Tensor) -> Tensor:
         >>> bool(kruppa_residuals(s.F[None], s.K1).abs().max() < 1e-12)
         True
     """
+    op = "kruppa_residuals"
+    _check_float(F, "F", op)
+    _check_float(K, "K", op)
     if F.dim() != 3 or F.shape[-2:] != (3, 3):
         raise ValueError(f"kruppa_residuals(): argument 'F' must have shape (B, 3, 3), got {tuple(F.shape)}")
     if K.shape[-2:] != (3, 3) or (K.dim() == 3 and K.shape[0] != F.shape[0]) or K.dim() not in (2, 3):
         raise ValueError(f"kruppa_residuals(): argument 'K' must have shape (3, 3) or (B, 3, 3), got {tuple(K.shape)}")
-    return torch.func.vmap(_residuals_one)(F.flatten(-2), K.expand(F.shape[0], 3, 3))
+    if F.dtype != K.dtype:
+        raise TypeError(f"{op}(): arguments 'F' ({F.dtype}) and 'K' ({K.dtype}) must have the same dtype")
+    _check_finite(F, "F", op, 1)
+    _check_finite(K, "K", op, K.dim() - 2)
+    F_scale = _check_nonzero(F, "F", op)
+    K_scale = _check_nonzero(K, "K", op)
+    # The residuals are invariant to the scales of F and K: dividing by the (detached) max-abs
+    # entries changes neither them nor their derivatives, and keeps |F| and K Kᵀ from under- or
+    # overflowing (F ~ 1e-300, K ~ 1e200).
+    K = K / K_scale[..., None, None]
+    sv = torch.linalg.svdvals(K.detach())
+    singular = sv[..., -1] <= torch.finfo(K.dtype).eps * sv[..., 0]
+    if bool(singular.any()):
+        where = f" at batch index {_first_bad(singular)}" if singular.dim() else ""
+        raise ValueError(f"{op}(): argument 'K' is singular{where} (condition number above 1/eps)")
+    return torch.func.vmap(_residuals_one)((F / F_scale[:, None, None]).flatten(-2), K.expand(F.shape[0], 3, 3))
 
 
 def self_calibrate(
@@ -85,7 +144,15 @@ def self_calibrate(
         cov_Fs: ``(B, P, 9, 9)`` their covariances, or None.
         image_size: ``(width, height)``; parameters are scaled by the width, and the default
             start is f = width, principal point at the centre.
-        init: ``(B, 3, 3)`` or ``(3, 3)`` starting intrinsics.
+        init: ``(B, 3, 3)`` or ``(3, 3)`` starting intrinsics (finite, positive focal lengths).
+        iterations: at most this many Levenberg–Marquardt steps (an int >= 0).
+
+    Raises:
+        TypeError: a tensor argument that is not a floating-point tensor, ``cov_Fs`` of another
+            dtype than ``Fs``, ``image_size`` not a pair of numbers, ``iterations`` not an int.
+        ValueError: a wrong shape, non-finite ``Fs``, ``cov_Fs`` or ``init``, a zero F, a
+            non-positive ``image_size`` or starting focal length, negative ``iterations``, or
+            residuals that are not finite at the start (a degenerate F).
 
     Example:
         >>> from torch_svdjac.geometry import make_scene
@@ -94,20 +161,41 @@ def self_calibrate(
         >>> [round(v, 3) for v in (K[0, 0, 0].item(), K[0, 1, 1].item(), K[0, 0, 2].item(), K[0, 1, 2].item())]
         [800.0, 800.0, 320.0, 240.0]
     """
+    op = "self_calibrate"
+    _check_float(Fs, "Fs", op)
     if Fs.dim() != 4 or Fs.shape[-2:] != (3, 3) or Fs.shape[1] < 2:
         raise ValueError(f"self_calibrate(): argument 'Fs' must have shape (B, P, 3, 3) with P >= 2, got {tuple(Fs.shape)}")
-    if cov_Fs is not None and cov_Fs.shape != (*Fs.shape[:2], 9, 9):
-        raise ValueError(f"self_calibrate(): argument 'cov_Fs' must have shape {(*Fs.shape[:2], 9, 9)}, got {tuple(cov_Fs.shape)}")
+    if cov_Fs is not None:
+        _check_float(cov_Fs, "cov_Fs", op)
+        if cov_Fs.shape != (*Fs.shape[:2], 9, 9):
+            raise ValueError(f"self_calibrate(): argument 'cov_Fs' must have shape {(*Fs.shape[:2], 9, 9)}, got {tuple(cov_Fs.shape)}")
+        if cov_Fs.dtype != Fs.dtype:
+            raise TypeError(f"{op}(): arguments 'Fs' ({Fs.dtype}) and 'cov_Fs' ({cov_Fs.dtype}) must have the same dtype")
     if not bool(torch.isfinite(Fs).all()):
         raise ValueError("self_calibrate(): argument 'Fs' has non-finite values")
+    _check_nonzero(Fs, "Fs", op)
+    if cov_Fs is not None:
+        _check_finite(cov_Fs, "cov_Fs", op, 2)
+    if (not isinstance(image_size, (tuple, list)) or len(image_size) != 2
+            or not all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in image_size)):
+        raise TypeError(f"{op}(): argument 'image_size' must be a pair (width, height) of numbers, got {image_size!r}")
+    if not all(0 < v < math.inf for v in image_size):
+        raise ValueError(f"{op}(): argument 'image_size' must be two finite positive numbers, got {image_size!r}")
+    iterations = _check_int(iterations, "iterations", op, 0)
     B, P = Fs.shape[:2]
     width, height = image_size
     scale = float(width)
     if init is None:
         theta = torch.tensor([width, width, width / 2, height / 2], dtype=Fs.dtype).expand(B, 4) / scale
     else:
-        A0 = init.expand(B, 3, 3)
+        _check_float(init, "init", op)
+        if init.shape not in ((3, 3), (B, 3, 3)):
+            raise ValueError(f"{op}(): argument 'init' must have shape (3, 3) or (B, 3, 3) = {(B, 3, 3)}, got {tuple(init.shape)}")
+        _check_finite(init, "init", op, init.dim() - 2)
+        A0 = init.to(Fs.dtype).expand(B, 3, 3)
         theta = torch.stack([A0[:, 0, 0], A0[:, 1, 1], A0[:, 0, 2], A0[:, 1, 2]], -1) / scale
+        if not bool((theta[:, :2] > 0).all()):
+            raise ValueError(f"{op}(): argument 'init' must have positive focal lengths K[..., 0, 0] and K[..., 1, 1]")
     theta = theta.clone()
     aspect = height / width
     Fflat = Fs.flatten(-2)  # (B, P, 9)
@@ -124,12 +212,21 @@ def self_calibrate(
     batched_r = torch.func.vmap(residuals)
     batched_J = torch.func.vmap(torch.func.jacfwd(residuals))
     lam = torch.full((B,), 1e-3, dtype=Fs.dtype)
+    first = True
     with torch.no_grad():
         for _ in range(iterations):
             w = (torch.func.vmap(weights)(theta, Fflat, cov_Fs)
                  if cov_Fs is not None else torch.ones(B, 3 * P, dtype=Fs.dtype))
             r = batched_r(theta, Fflat) * w
             J = batched_J(theta, Fflat) * w.unsqueeze(-1)
+            if first:  # NaN residuals would refuse every step and return the start as the answer
+                bad = ~(torch.isfinite(r).all(-1) & torch.isfinite(J).flatten(1).all(-1))
+                if bool(bad.any()):
+                    raise ValueError(
+                        f"{op}(): the Kruppa residuals of problem {_first_bad(bad)} are not finite at the starting "
+                        "intrinsics: degenerate 'Fs' (e.g. a pure translation, equal singular values) or 'init'"
+                    )
+                first = False
             H, g = J.mT @ J, J.mT @ r.unsqueeze(-1)
             cost = (r * r).sum(-1)
             step = torch.linalg.solve(H + lam[:, None, None] * torch.diag_embed(H.diagonal(dim1=-2, dim2=-1) + 1e-12), -g).squeeze(-1)

@@ -7,12 +7,18 @@ e2 = K2 t.
 """
 from __future__ import annotations
 
+import math
+import numbers
 from typing import NamedTuple, Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor
 
 __all__ = ["TwoViewScene", "add_noise", "intrinsics", "make_scene", "skew"]
+
+# make_scene draws 4 * n_points candidate points per round and keeps those visible in both
+# images; a pose that leaves (almost) no common field of view gives up after this many rounds.
+MAX_ROUNDS = 100
 
 
 class TwoViewScene(NamedTuple):
@@ -64,6 +70,51 @@ def _rotation_between(a: Tensor, b: Tensor) -> Tensor:
     return torch.eye(3, dtype=a.dtype) + vx + vx @ vx * ((1 - c) / s**2)
 
 
+def _is_real(x) -> bool:
+    return isinstance(x, numbers.Real) and not isinstance(x, bool)
+
+
+def _check_pair(value, name: str, what: str) -> Tuple[float, float]:
+    """A pair of finite numbers (a list or tuple of two); TypeError otherwise, ValueError if not finite."""
+    if not isinstance(value, (tuple, list)) or len(value) != 2 or not all(_is_real(v) for v in value):
+        raise TypeError(f"make_scene(): argument '{name}' must be a pair {what} of numbers, got {value!r}")
+    if not all(math.isfinite(v) for v in value):
+        raise ValueError(f"make_scene(): argument '{name}' must be finite, got {value!r}")
+    return float(value[0]), float(value[1])
+
+
+def _check_rotation(R) -> None:
+    if not isinstance(R, Tensor):
+        raise TypeError(f"make_scene(): argument 'R' must be a torch.Tensor, got {type(R).__name__}")
+    if R.shape != (3, 3):
+        raise ValueError(f"make_scene(): argument 'R' must have shape (3, 3), got {tuple(R.shape)}")
+    if not bool(torch.isfinite(R).all()):
+        raise ValueError("make_scene(): argument 'R' has non-finite values")
+    Rd = R.detach().to(torch.float64)
+    tol = max(1e-6, 100 * torch.finfo(R.dtype).eps) if R.is_floating_point() else 1e-6
+    if float((Rd.T @ Rd - torch.eye(3, dtype=torch.float64)).abs().max()) > tol or float(torch.linalg.det(Rd)) < 0:
+        raise ValueError(f"make_scene(): argument 'R' must be a rotation matrix (RᵀR = I, det R = +1), got {R.tolist()}")
+
+
+def _unit_translation(t, dtype: torch.dtype) -> Tensor:
+    if not isinstance(t, Tensor):
+        raise TypeError(f"make_scene(): argument 't' must be a torch.Tensor, got {type(t).__name__}")
+    if t.shape != (3,):
+        raise ValueError(f"make_scene(): argument 't' must have shape (3,), got {tuple(t.shape)}")
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"make_scene(): argument 't' has non-finite values, got {t.tolist()}")
+    if not t.is_floating_point():
+        t = t.to(dtype)
+    scale = t.abs().max()
+    if scale == 0:
+        raise ValueError("make_scene(): argument 't' is zero: it has no direction to normalise")
+    finfo = torch.finfo(dtype)
+    if not 4 * finfo.tiny**0.5 < t.norm() < finfo.max**0.5 / 4:
+        t = t / scale  # |t| would underflow to 0 (t = (0, 0, 1e-300)) or overflow: to a max-norm of 1 first
+    t = t.to(dtype)
+    return t / t.norm()
+
+
 def make_scene(
     *,
     n_points: int = 50,
@@ -93,11 +144,22 @@ def make_scene(
         >>> s.points1.shape, s.F.shape
         (torch.Size([20, 2]), torch.Size([3, 3]))
     """
+    if isinstance(n_points, bool) or not isinstance(n_points, numbers.Integral):
+        raise TypeError(f"make_scene(): argument 'n_points' must be an int, got {type(n_points).__name__}")
     if n_points < 1:
         raise ValueError(f"make_scene(): argument 'n_points' must be positive, got {n_points}")
+    if not all(v > 0 for v in _check_pair(image_size, "image_size", "(width, height)")):
+        raise ValueError(f"make_scene(): argument 'image_size' must be positive, got {image_size!r}")
+    near, far = _check_pair(depth, "depth", "(near, far)")
+    if not 0 < near < far:
+        raise ValueError(f"make_scene(): argument 'depth' must satisfy 0 < near < far, got {depth!r}")
     gen = generator if generator is not None else torch.Generator().manual_seed(0)
     width, height = image_size
     if K is None:
+        if not _is_real(focal):
+            raise TypeError(f"make_scene(): argument 'focal' must be a number, got {type(focal).__name__}")
+        if not 0 < focal < math.inf:
+            raise ValueError(f"make_scene(): argument 'focal' must be finite and positive, got {focal!r}")
         K = intrinsics(focal, (width / 2.0, height / 2.0), dtype=dtype)
     elif K.shape != (3, 3) or not bool(torch.isfinite(K).all()) or float(torch.linalg.det(K)) == 0:
         raise ValueError(f"make_scene(): argument 'K' must be a finite invertible (3, 3) matrix, got shape {tuple(K.shape)}")
@@ -106,6 +168,8 @@ def make_scene(
     Kinv = torch.linalg.inv(K)
     if epipoles is not None:
         e1, e2 = (torch.tensor([float(e[0]), float(e[1]), 1.0], dtype=dtype) for e in epipoles)
+        if not bool(torch.isfinite(torch.stack([e1, e2])).all()):
+            raise ValueError(f"make_scene(): argument 'epipoles' must be finite, got {epipoles!r}")
         t = Kinv @ e2
         t = t / t.norm()  # forward motion: e2 = K t
         d1 = Kinv @ e1
@@ -114,13 +178,18 @@ def make_scene(
         if R is None:
             w = 0.1 * torch.randn(3, generator=gen, dtype=dtype)
             R = torch.linalg.matrix_exp(skew(w))
+        else:
+            _check_rotation(R)
+            R = R.to(dtype)
         if t is None:
             t = torch.randn(3, generator=gen, dtype=dtype)
             t[2] = t[2].abs() * 0.3
-        t = t / t.norm()
-    X = []
-    while sum(len(x) for x in X) < n_points:
-        z = torch.empty(4 * n_points, dtype=dtype).uniform_(*depth, generator=gen)
+            t = t / t.norm()
+        else:
+            t = _unit_translation(t, dtype)
+    X, found = [], 0
+    for _ in range(MAX_ROUNDS):
+        z = torch.empty(4 * n_points, dtype=dtype).uniform_(near, far, generator=gen)
         uv = torch.stack(
             [torch.empty(4 * n_points, dtype=dtype).uniform_(0, width, generator=gen),
              torch.empty(4 * n_points, dtype=dtype).uniform_(0, height, generator=gen),
@@ -131,6 +200,15 @@ def make_scene(
         p2 = p2[:, :2] / p2[:, 2:]
         ok = (X2[:, 2] > 0.1) & (p2[:, 0] >= 0) & (p2[:, 0] < width) & (p2[:, 1] >= 0) & (p2[:, 1] < height)
         X.append(Xc[ok])
+        found += int(ok.sum())
+        if found >= n_points:
+            break
+    else:
+        raise ValueError(
+            f"make_scene(): only {found} of {MAX_ROUNDS * 4 * n_points} random points were in front of both cameras "
+            f"and inside both images, {n_points} needed: the pose ('R', 't' or 'epipoles'), 'depth', 'K' and "
+            "'image_size' leave (almost) no common field of view"
+        )
     X = torch.cat(X)[:n_points]
     p1, p2 = X @ K.T, (X @ R.T + t) @ K.T
     from .epipolar import normalize_fundamental  # the gauge every estimate here uses
@@ -148,8 +226,8 @@ def add_noise(points: Tensor, sigma: float, *, n_samples: Optional[int] = None,
         >>> add_noise(torch.zeros(5, 2, dtype=torch.float64), 1.0, n_samples=3).shape
         torch.Size([3, 5, 2])
     """
-    if not sigma >= 0:
-        raise ValueError(f"add_noise(): argument 'sigma' must be >= 0, got {sigma!r}")
+    if not 0 <= sigma < math.inf:
+        raise ValueError(f"add_noise(): argument 'sigma' must be finite and >= 0, got {sigma!r}")
     shape = points.shape if n_samples is None else (n_samples, *points.shape)
     return points + sigma * torch.randn(shape, generator=generator, dtype=points.dtype)
 
