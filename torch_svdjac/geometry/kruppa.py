@@ -88,6 +88,10 @@ def kruppa_residuals(F: Tensor, K: Tensor) -> Tensor:
     intrinsics ``K (B, 3, 3)`` or ``(3, 3)`` (the same camera in both views). Zero for the true
     K and a noise-free F; invariant to the scales of F and K.
 
+    The ratios are 0/0 where u1ᵀωu2 = v1ᵀωv2 = 0: for ω = c·I, i.e. K a multiple of the
+    identity with an essential F (normalised coordinates), and for F with r = s, where the SVD's
+    split of the pair is arbitrary. The residuals are meaningless there; use pixel coordinates.
+
     Raises:
         TypeError: ``F`` or ``K`` is not a floating-point tensor, or their dtypes differ.
         ValueError: a wrong shape; non-finite entries; an F or K that is zero, or a K that is
