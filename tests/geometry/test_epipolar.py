@@ -177,6 +177,10 @@ def test_bad_covariance_arguments():
             fn(zero, C)
         with pytest.raises(ValueError, match="'F' has rank below 2 at batch index 0"):
             fn(rank1, C)
+    with pytest.raises(TypeError, match="'cov_F' must have the dtype of 'F' \\(torch.float64\\), got torch.float32"):
+        epipoles_with_covariance(s.F[None], C.float())
+    with pytest.raises(TypeError, match="'F' must be a float32 or float64 tensor, got torch.int64"):
+        epipoles_with_covariance(s.F[None].long(), C)
     with pytest.raises(NotImplementedError, match="refine=True gives no gradients"):
         fundamental_with_covariance(p1.clone().requires_grad_(), p2, refine=True)
     with torch.no_grad():

@@ -353,6 +353,10 @@ def _check_F(F: Tensor, cov_F: Tensor, op: str, names=("F", "cov_F")) -> None:
         raise ValueError(f"{op}(): argument '{names[0]}' must have shape (B, 3, 3), got {tuple(getattr(F, 'shape', ()))}")
     if not isinstance(cov_F, Tensor) or cov_F.shape != (F.shape[0], 9, 9):
         raise ValueError(f"{op}(): argument '{names[1]}' must have shape (B, 9, 9), got {tuple(getattr(cov_F, 'shape', ()))}")
+    if F.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"{op}(): argument '{names[0]}' must be a float32 or float64 tensor, got {F.dtype}")
+    if cov_F.dtype != F.dtype:
+        raise TypeError(f"{op}(): argument '{names[1]}' must have the dtype of '{names[0]}' ({F.dtype}), got {cov_F.dtype}")
     _check_finite(F, names[0], op)
     _check_finite(cov_F, names[1], op)
     zero = (F.detach() == 0).flatten(1).all(1)
