@@ -98,8 +98,14 @@ def test_bad_input():
         kruppa_residuals(torch.eye(3), torch.eye(3))
     with pytest.raises(ValueError, match="'K'"):
         kruppa_residuals(F, torch.eye(4))
-    with pytest.raises(ValueError, match="argument 'K' must be a finite invertible"):
+    with pytest.raises(ValueError, match="argument 'K' must be finite and invertible"):
         make_scene(K=torch.zeros(3, 3))
+    with pytest.raises(ValueError, match="argument 'K' must be finite and invertible"):
+        make_scene(K=torch.full((3, 3), float("nan")))
+    with pytest.raises(ValueError, match=r"argument 'K' must have shape \(3, 3\)"):
+        make_scene(K=torch.eye(4))
+    with pytest.raises(TypeError, match="argument 'K' must be a floating-point tensor, got list"):
+        make_scene(K=[[800.0, 0, 320], [0, 800, 240], [0, 0, 1]])
 
 
 def three_fs(seed=0):

@@ -161,8 +161,13 @@ def make_scene(
         if not 0 < focal < math.inf:
             raise ValueError(f"make_scene(): argument 'focal' must be finite and positive, got {focal!r}")
         K = intrinsics(focal, (width / 2.0, height / 2.0), dtype=dtype)
-    elif K.shape != (3, 3) or not bool(torch.isfinite(K).all()) or float(torch.linalg.det(K)) == 0:
-        raise ValueError(f"make_scene(): argument 'K' must be a finite invertible (3, 3) matrix, got shape {tuple(K.shape)}")
+    elif not isinstance(K, Tensor) or not K.is_floating_point():
+        got = K.dtype if isinstance(K, Tensor) else type(K).__name__
+        raise TypeError(f"make_scene(): argument 'K' must be a floating-point tensor, got {got}")
+    elif K.shape != (3, 3):
+        raise ValueError(f"make_scene(): argument 'K' must have shape (3, 3), got {tuple(K.shape)}")
+    elif not bool(torch.isfinite(K).all()) or float(torch.linalg.det(K.detach().double())) == 0:
+        raise ValueError(f"make_scene(): argument 'K' must be finite and invertible, got {K.tolist()}")
     else:
         K = K.to(dtype)
     Kinv = torch.linalg.inv(K)
