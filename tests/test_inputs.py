@@ -83,7 +83,7 @@ def test_step_below_the_resolution_of_A():
     """A step lost in rounding (A ± h == A) used to return an all-zero Jacobian."""
     A = torch.eye(3, dtype=torch.float64).expand(2, 3, 3).clone()
     A[1] *= 1e10
-    with pytest.raises(ValueError, match=r"argument 'step' \(1e-300\) is below the resolution of A"):
+    with pytest.raises(ValueError, match=r"argument 'step' \(1e-300\) is too small for A"):
         torch_svdjac.finite_difference_jacobian(A[0], step=1e-300)
     with pytest.raises(ValueError, match="at batch index 1"):
         torch_svdjac.finite_difference_jacobian(A, step=1e-7)
@@ -93,7 +93,7 @@ def test_step_below_the_resolution_of_A():
 @pytest.mark.parametrize("full", ["no", 1, None])
 def test_full_matrices_must_be_a_bool(full):
     """As torch.linalg.svd: a string used to count as True."""
-    with pytest.raises(TypeError, match="svd\\(\\): argument 'full_matrices' must be a bool"):
+    with pytest.raises(TypeError, match=f"svd\\(\\): argument 'full_matrices' must be a bool, got {type(full).__name__}"):
         torch_svdjac.svd(torch.eye(3, dtype=torch.float64), full_matrices=full)
 
 

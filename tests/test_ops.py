@@ -229,8 +229,9 @@ def test_backward_and_jvp_implementations_match_reference(kernel_path):
 
 
 def test_tall_matrix_beyond_int_squared(gen):
-    """max(M, N)^2 above 2^31 - 1 (int indices of M x M would overflow): backward and jvp
-    still match reference.py (the thin factors are small)."""
+    """A smoke test of the per-matrix path for max(M, N)^2 above 2^31 - 1, which batched ATen code
+    served before: backward and jvp match reference.py (the thin factors themselves are small,
+    so this does not reach int32 offsets)."""
     A = torch.randn(46341, 3, generator=gen, dtype=torch.float64)
     U, S, Vh = torch.ops.svdjac.svd(A, False)
     gU, gS, gVh = (torch.randn(t.shape, generator=gen, dtype=torch.float64) for t in (U, S, Vh))

@@ -188,8 +188,8 @@ def finite_difference_jacobian(A: Tensor, *, step: Optional[float] = None) -> SV
             if step is not None and a.numel() and not h > 4 * torch.finfo(A.dtype).eps * float(a.abs().max()):
                 where = f" at batch index {len(out['dS'])}" if batch else ""
                 raise ValueError(
-                    f"finite_difference_jacobian(): argument 'step' ({step!r}) is below the resolution of A "
-                    f"(max |A| = {float(a.abs().max())!r}{where}): A ± step rounds to A"
+                    f"finite_difference_jacobian(): argument 'step' ({step!r}) is too small for A (max |A| = "
+                    f"{float(a.abs().max())!r}{where}): steps up to 4 eps max |A| are lost to rounding in A ± step"
                 )
             perturbed = torch.cat([a + h * eye, a - h * eye])  # (2 M N, M, N)
             Up, Sp, Vhp = align_svd(*svd(perturbed), u, s, vh, tol=h)

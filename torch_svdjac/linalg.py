@@ -137,7 +137,9 @@ def svd(A: Tensor, full_matrices: bool = False, *, degenerate_tol: Optional[floa
     """
     _check_matrix(A, "A", "svd")
     if not isinstance(full_matrices, bool):
-        raise TypeError(f"svd(): argument 'full_matrices' must be a bool, got {type(full_matrices).__name__}")
+        kind = type(full_matrices)
+        name = kind.__qualname__ if kind.__module__ == "builtins" else f"{kind.__module__}.{kind.__qualname__}"
+        raise TypeError(f"svd(): argument 'full_matrices' must be a bool, got {name}")
     tol = _check_tol(degenerate_tol, "svd")
     if _plain_eager(A):
         if not (A.requires_grad and torch.is_grad_enabled()):

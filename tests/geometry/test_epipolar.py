@@ -223,3 +223,35 @@ def test_degenerate_correspondences_are_refused():
         fundamental_8point(p1, p2.float())
     with pytest.raises(TypeError, match="'points1' must be a float32 or float64 tensor, got torch.float16"):
         fundamental_8point(p1.half(), p2.half())
+
+
+def test_float32_covariance_at_eight_points():
+    """float32 with the minimal 8 points: cov_F within 1e-2 of float64's on every scene (the Gram
+    matrix behind the derivatives, formed in float32, had s_8/s_1 below the default tolerance
+    and gave 97-100 % errors on 5 of 6 scenes). Genuine minimal float32 samples pass the
+    degeneracy check (s_8 / s_1 reaches ~70 eps), and float32 pixel F passes the epipoles'
+    rank check (s_2 / s_1 ~ 1e-5)."""
+    worst = 0.0
+    for seed in range(6):
+        s = scene(8, seed=seed)
+        _, c64 = fundamental_with_covariance(s.points1[None], s.points2[None], sigma=1.0)
+        F32, c32 = fundamental_with_covariance(s.points1[None].float(), s.points2[None].float(), sigma=1.0)
+        worst = max(worst, float((c32.double() - c64).abs().max() / c64.abs().max()))
+        epipoles_with_covariance(F32, c32)
+    assert worst < 1e-2
+
+
+@pytest.mark.parametrize("sigma", [0.5, torch.tensor(0.5, dtype=torch.float64), torch.tensor([0.5], dtype=torch.float64), torch.tensor(1)])
+def test_sigma_forms(sigma):
+    """Numbers and one-element tensors (as before the checks); a batched sigma under vmap."""
+    s = scene(12)
+    _, cov = fundamental_with_covariance(s.points1[None], s.points2[None], sigma=sigma)
+    _, ref = fundamental_with_covariance(s.points1[None], s.points2[None], sigma=float(sigma))
+    torch.testing.assert_close(cov, ref)
+
+
+def test_sigma_under_vmap():
+    s = scene(12)
+    f = lambda sg: fundamental_with_covariance(s.points1[None], s.points2[None], sigma=sg)[1]  # noqa: E731
+    covs = torch.func.vmap(f)(torch.tensor([0.5, 1.0], dtype=torch.float64))
+    torch.testing.assert_close(covs[1], 4 * covs[0])

@@ -21,7 +21,7 @@ def data():
 
 
 def gradcheck(head, p1, p2, w, outputs=slice(None), atol=1e-8, rtol=1e-6):
-    # eps = 1e-4: pixel epipoles (~500 px) amplify rounding in a smaller step beyond atol
+    # eps = 1e-4: pixel epipoles (5000-10000 px in this scene) amplify rounding in a smaller step beyond atol
     fn = lambda a, b, c: tuple(head(a, b, c))[outputs]  # noqa: E731
     return torch.autograd.gradcheck(fn, (p1, p2, w), eps=1e-4, atol=atol, rtol=rtol)
 
@@ -37,7 +37,7 @@ def test_heads_gradcheck_noisy(data):
     args = inputs(s, noisy1, w, exact=False)
     assert gradcheck(FundamentalCovarianceHead(0.5), *args)
     assert gradcheck(RelativePoseCovarianceHead(s.K1, s.K2, 0.5), *args)
-    # epipoles of ~6000 px: differences of such values carry rounding of ~1e-4
+    # epipoles of ~10000 px here: differences of such values carry rounding of ~1e-4
     assert gradcheck(EpipoleCovarianceHead(0.5), *args, atol=1e-5, rtol=1e-3)
 
 
@@ -52,7 +52,7 @@ def test_heads_gradcheck_at_exact_essential(data):
     s, noisy1, w = data
     args = inputs(s, noisy1, w, exact=True)
     assert gradcheck(FundamentalCovarianceHead(0.5), *args)
-    # exact data: the epipoles do not depend on the weights, and the differences of ~500 px
+    # exact data: the epipoles do not depend on the weights, and the differences of ~5000 px
     # values are rounding noise of ~1e-5: a relative 2e-7 tolerance
     assert gradcheck(EpipoleCovarianceHead(0.5), *args, atol=1e-4, rtol=1e-3)
     assert gradcheck(RelativePoseCovarianceHead(s.K1, s.K2, 0.5), *args)

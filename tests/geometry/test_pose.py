@@ -269,7 +269,7 @@ def test_intrinsics_are_checked():
             call(singular)
         with pytest.raises(TypeError, match="'K1' must have dtype torch.float64, got torch.float32"):
             call(s.K1.float())
-        with pytest.raises(ValueError, match=r"'K1' must have shape \(3, 3\) or \(B, 3, 3\) with B = 1"):
+        with pytest.raises(ValueError, match=r"'K1' must have shape \(3, 3\), \(1, 3, 3\) or \(B, 3, 3\) with B = 1"):
             call(s.K1.expand(2, 3, 3))
 
 
@@ -300,3 +300,12 @@ def test_empty_batch():
     assert R.shape == (0, 3, 3) and t.shape == (0, 3)
     pose = motion_with_covariance(E, C, p, p, s.K1, s.K2)
     assert [tuple(x.shape) for x in pose] == [(0, 3, 3), (0, 3), (0, 9, 9), (0, 3, 3), (0, 9, 3)]
+
+
+def test_intrinsics_batch_of_one_broadcasts():
+    """K (1, 3, 3) with B > 1 problems, as expand allowed before the checks."""
+    s = scene(0)
+    p1, p2 = s.points1[None].expand(2, -1, -1), s.points2[None].expand(2, -1, -1)
+    E = (s.K2.T @ fundamental_8point(p1, p2) @ s.K1)
+    R, t = relative_pose(E, p1, p2, s.K1[None], s.K2[None])
+    torch.testing.assert_close(R, s.R.expand(2, 3, 3), atol=1e-8, rtol=0)

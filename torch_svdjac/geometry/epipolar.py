@@ -7,11 +7,11 @@ differentiable and ``torch.func.jacrev`` gives its Jacobian with respect to the 
 from __future__ import annotations
 
 import math
-import numbers
 from typing import NamedTuple, Optional, Tuple
 
 import torch
 from torch import Tensor
+from torch._C._functorch import is_batchedtensor
 
 from ..linalg import svd
 
@@ -62,8 +62,10 @@ def _check_points(points1, points2, weights, op: str) -> None:
         flat = ~(spread > 0)
         if bool(flat.any()):
             raise ValueError(f"{op}(): all points of an image coincide at batch index {int(flat.nonzero()[0, 0])}")
+        # structural rank deficiency leaves s_8 at rounding level (about 0.01 eps s_1 here),
+        # while genuine minimal float32 samples reach s_8 ~ 70 eps s_1
         S = torch.linalg.svdvals(_design(points1, points2, weights)[0])
-        low = ~(S[:, 7] > 1e3 * torch.finfo(S.dtype).eps * S[:, 0])
+        low = ~(S[:, 7] > 16 * torch.finfo(S.dtype).eps * S[:, 0])
         if bool(low.any()):
             raise ValueError(
                 f"{op}(): the correspondences are degenerate at batch index {int(low.nonzero()[0, 0])} (the design "
@@ -152,18 +154,30 @@ def _eight_point(points1: Tensor, points2: Tensor, weights: Optional[Tensor]) ->
 def _null_vector(A: Tensor) -> Tensor:
     """The right singular vector (..., 9) of the smallest singular value of A (..., N, 9).
 
-    Its value comes from the SVD of A; its derivatives, of every order, from the SVD of the
-    Gram matrix AᵀA (the same vector, up to a sign aligned here). At noise-free points s_9 = 0:
-    A's other left null directions then lie outside its SVD, and second derivatives through
-    it lose their term (the 0·∞ limit that S+ drops; README, limitations). The 9 × 9 Gram
-    matrix has a simple zero singular value and no such directions, so they stay exact, while
-    the value keeps the accuracy of A's own SVD (the Gram matrix squares its conditioning).
+    Its value comes from the SVD of A. Its derivatives come from there too, except near
+    noise-free points (s_9 s_1 < s_8²), where they come from the SVD of the Gram matrix AᵀA:
+    the same vector (its sign aligned here) for every A. As s_9 → 0, second derivatives
+    through A's own SVD need all of A's left null directions, of which its SVD holds one (at
+    s_9 = 0 the 0·∞ term that S⁺ drops is lost; README, second derivatives). The 9 × 9 Gram
+    matrix has a simple smallest singular value and no such directions, so its derivatives
+    are exact to every order; it squares the conditioning (error ~ eps (s_1/s_8)²), so it is
+    formed and decomposed in float64, from A scaled by a constant to ‖A‖ = 1, and not used when
+    s_8 < 1.5e-6 s_1 (F nearly undetermined; there A's SVD gives exact first derivatives).
     """
-    # N = 8 leaves the null vector outside the thin SVD: take it from the full V (DESIGN.md D6).
-    v = svd(A, full_matrices=A.shape[-2] < 9).Vh[..., 8, :]
-    w = svd(A.mT @ A).Vh[..., 8, :]
-    w = w * torch.where((w * v).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(w.dtype).detach()
-    return v.detach() + (w - w.detach())
+    # N = 8 leaves the null vector outside the thin SVD: take it from the full V (D6).
+    _, S, Vh = svd(A, full_matrices=A.shape[-2] < 9)
+    v = Vh[..., 8, :]
+    s = S.detach().to(torch.float64)
+    s1, s8 = s[..., 0], s[..., 7]
+    s9 = s[..., 8] if s.shape[-1] > 8 else torch.zeros_like(s8)
+    eps64 = torch.finfo(torch.float64).eps
+    gram = (s9 * s1 < s8 * s8) & (s8 * s8 > 1e4 * eps64 * s1 * s1)
+    scale = A.detach().flatten(-2).norm(dim=-1).clamp_min(torch.finfo(A.dtype).tiny)[..., None, None]
+    B = (A / scale).to(torch.float64)  # the vector does not depend on A's scale
+    w = svd(B.mT @ B).Vh[..., 8, :]
+    w = w * torch.where((w * v.detach().to(w.dtype)).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(w.dtype)
+    step = torch.where(gram[..., None], w - w.detach(), (v - v.detach()).to(w.dtype))
+    return v.detach() + step.to(A.dtype)
 
 
 def fundamental_with_covariance(
@@ -326,13 +340,22 @@ def _null_vectors(Fflat: Tensor) -> Tuple[Tensor, Tensor]:
 
 
 def _check_sigma(sigma, op: str) -> None:
-    """sigma: a finite real >= 0 (a Python number or a 0-dim floating tensor)."""
-    if isinstance(sigma, Tensor) and sigma.dim() == 0 and sigma.is_floating_point():
+    """sigma: a finite real >= 0: a number, or a one-element tensor or array (a tensor under
+    torch.func.vmap is not checked: its values are not available)."""
+    if isinstance(sigma, Tensor):
+        if sigma.numel() != 1 or sigma.is_complex() or sigma.dtype == torch.bool:
+            raise TypeError(f"{op}(): argument 'sigma' must be a real number or a one-element real tensor, "
+                            f"got a {sigma.dtype} tensor of shape {tuple(sigma.shape)}")
+        if is_batchedtensor(sigma):
+            return
         value = float(sigma.detach())
-    elif isinstance(sigma, numbers.Real) and not isinstance(sigma, bool):
-        value = float(sigma)
-    else:
+    elif isinstance(sigma, (bool, str, bytes)) or not hasattr(type(sigma), "__float__"):
         raise TypeError(f"{op}(): argument 'sigma' must be a real number, got {type(sigma).__name__}")
+    else:
+        try:
+            value = float(sigma)
+        except (TypeError, ValueError) as err:
+            raise TypeError(f"{op}(): argument 'sigma' must be a real number, got {type(sigma).__name__}") from err
     if not (math.isfinite(value) and value >= 0):
         raise ValueError(f"{op}(): argument 'sigma' must be finite and >= 0, got {value!r}")
 
@@ -368,8 +391,9 @@ def _check_rank2(F: Tensor, op: str) -> None:
     """The epipoles need F's rank-2 part: s_2 well above rounding relative to s_1."""
     if F.shape[0] == 0:
         return
+    # pixel-coordinate F has s_2 / s_1 down to ~1e-5 (K's scale); a rank-1 F has ~eps
     S = torch.linalg.svdvals(F.detach())
-    low = ~(S[:, 1] > 1e3 * torch.finfo(F.dtype).eps * S[:, 0])
+    low = ~(S[:, 1] > 16 * torch.finfo(F.dtype).eps * S[:, 0])
     if bool(low.any()):
         i = int(low.nonzero()[0, 0])
         raise ValueError(f"{op}(): argument 'F' has rank below 2 at batch index {i} (singular values "

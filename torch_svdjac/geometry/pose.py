@@ -78,15 +78,16 @@ def _check_K(K, name: str, like: Tensor, op: str) -> Tensor:
     if not isinstance(K, Tensor):
         raise TypeError(f"{op}(): argument '{name}' must be a tensor, got {type(K).__name__}")
     B = like.shape[0]
-    if K.dim() not in (2, 3) or K.shape[-2:] != (3, 3) or (K.dim() == 3 and K.shape[0] != B):
-        raise ValueError(f"{op}(): argument '{name}' must have shape (3, 3) or (B, 3, 3) with B = {B}, got {tuple(K.shape)}")
+    if K.dim() not in (2, 3) or K.shape[-2:] != (3, 3) or (K.dim() == 3 and K.shape[0] not in (1, B)):
+        raise ValueError(f"{op}(): argument '{name}' must have shape (3, 3), (1, 3, 3) or (B, 3, 3) with B = {B}, "
+                         f"got {tuple(K.shape)}")
     if K.dtype != like.dtype:
         raise TypeError(f"{op}(): argument '{name}' must have dtype {like.dtype}, got {K.dtype}")
     K = K.expand(B, 3, 3)
     _check_finite(K, name, op)
     if B > 0:
         S = torch.linalg.svdvals(K.detach())
-        low = ~(S[:, 2] > 1e3 * torch.finfo(K.dtype).eps * S[:, 0])
+        low = ~(S[:, 2] > 16 * torch.finfo(K.dtype).eps * S[:, 0])  # s_3 / s_1 ~ 1 / f for a pinhole K
         if bool(low.any()):
             raise ValueError(f"{op}(): argument '{name}' is singular at batch index {int(low.nonzero()[0, 0])}")
     return K
