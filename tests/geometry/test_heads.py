@@ -69,3 +69,18 @@ def test_nll_training_step_is_finite(data):
     nll = 0.5 * (r.T @ torch.linalg.solve(cov, r)).squeeze() + 0.5 * torch.logdet(cov)
     nll.backward()
     assert bool(torch.isfinite(w.grad).all()) and float(w.grad.abs().sum()) > 0
+
+
+@pytest.mark.parametrize("exact", [True, False])
+def test_heads_in_float32_match_float64(data, exact):
+    """The whole pipeline in float32 (module.float(), float32 points and weights): every output
+    close to float64's (measured: 1.2e-3 relative at worst, the epipole covariances on the LAPACK path). The input
+    checks (degeneracy, rank, singular K) accept such data."""
+    s, noisy1, w = data
+    p1 = (s.points1 if exact else noisy1)[None]
+    for head in (FundamentalCovarianceHead(0.5), EpipoleCovarianceHead(0.5), RelativePoseCovarianceHead(s.K1, s.K2, 0.5)):
+        ref = tuple(head(p1, s.points2[None], w))
+        got = tuple(head.float()(p1.float(), s.points2[None].float(), w.float()))
+        for a, b in zip(got, ref):
+            assert a.dtype == torch.float32
+            assert float((a.double() - b).abs().max()) <= 5e-3 * float(b.abs().max()), type(head).__name__
