@@ -166,3 +166,29 @@ def test_mahalanobis_and_coverage_rank_deficient(gen):
     with pytest.raises(ValueError, match="do not match"):
         mahalanobis(samples, mean[:2], cov)
     assert math.isfinite(float(d.sum()))
+
+
+def test_float32_covariances():
+    """Mixed dtypes are TypeErrors naming the argument (torch's matmul error named none); a
+    float32 covariance with eigenvalues below its resolution gives no NaN distances: an explicit
+    rank above its positive eigenvalues is refused (sqrt of a negative was NaN), and the
+    eigendecomposition runs in float64."""
+    J, cov = torch.randn(3, 4, dtype=torch.float32), torch.eye(4, dtype=torch.float64)
+    with pytest.raises(TypeError, match="'cov' must have the dtype of 'jacobian'"):
+        propagate_covariance(J, cov)
+    with pytest.raises(TypeError, match="'cov_x' must have the dtype of 'x'"):
+        covariance_of(lambda x: 2.0 * x.sum(), torch.ones(4), cov)
+    y, c = covariance_of(lambda x: x.sum() * 2.0, torch.ones(4), cov.float(), mode="fwd")
+    assert c.dtype == torch.float32 and float(c) == 16.0
+    g = torch.Generator().manual_seed(0)
+    Q = torch.linalg.qr(torch.randn(5, 5, generator=g, dtype=torch.float64))[0]
+    C64 = Q @ torch.diag(torch.tensor([1.0, 1e-2, 1e-4, 1e-9, 0.0], dtype=torch.float64)) @ Q.T
+    C32 = C64.float()
+    x = torch.randn(100, 5, generator=g, dtype=torch.float64) @ torch.linalg.cholesky(C64 + 1e-12 * torch.eye(5, dtype=torch.float64)).T
+    d = mahalanobis(x.float(), torch.zeros(5), C32, rank=3)
+    assert d.dtype == torch.float32 and bool(torch.isfinite(d).all())
+    torch.testing.assert_close(d.double(), mahalanobis(x, torch.zeros(5, dtype=torch.float64), C64, rank=3), rtol=1e-3, atol=1e-3)
+    positive = int((torch.linalg.eigvalsh(C32.double()) > 0).sum())
+    with pytest.raises(ValueError, match="positive eigenvalues, fewer than rank=5"):
+        mahalanobis(x.float(), torch.zeros(5), C32, rank=5)
+    assert positive < 5

@@ -161,7 +161,10 @@ def finite_difference_jacobian(A: Tensor, *, step: Optional[float] = None) -> SV
 
     Args:
         A: ``(*, M, N)`` float32/float64 tensor.
-        step: the step ``h`` (absolute); default ``eps(dtype)^(1/3) · s_max`` per matrix.
+        step: the step ``h`` (absolute); default ``eps(dtype)^(1/3) · s_max`` per matrix. In
+            float32 that is 5e-3 · s_max: singular values or gaps below it get O(1) errors (the
+            alignment merges such gaps into one cluster), so check float32 inputs in float64
+            (``A.double()``).
 
     Returns:
         :class:`SVDJacobian` in the layout of :func:`svd_jacobian` (not differentiable).

@@ -60,9 +60,9 @@ def _check_points(x, x_name: str, mean, cov, op: str, batched: bool = False) -> 
         )
 
 
-def _numerical_rank(evals: Tensor) -> int:
-    """Eigenvalues of a covariance above D · eps · λ_max."""
-    return int((evals > evals.max() * evals.shape[-1] * torch.finfo(evals.dtype).eps).sum())
+def _numerical_rank(evals: Tensor, dtype: torch.dtype) -> int:
+    """Eigenvalues of a covariance above D · eps(dtype) · λ_max (dtype: the covariance's own)."""
+    return int((evals > evals.max() * evals.shape[-1] * torch.finfo(dtype).eps).sum())
 
 
 def propagate_covariance(jacobian: Tensor, cov: Tensor, *, batch_dims: int = 0) -> Tensor:
@@ -87,6 +87,8 @@ def propagate_covariance(jacobian: Tensor, cov: Tensor, *, batch_dims: int = 0) 
     op = "propagate_covariance"
     _check_tensor(jacobian, "jacobian", op)
     _check_tensor(cov, "cov", op)
+    if cov.dtype != jacobian.dtype:
+        raise TypeError(f"{op}(): argument 'cov' must have the dtype of 'jacobian' ({jacobian.dtype}), got {cov.dtype}")
     batch_dims = _check_int(batch_dims, "batch_dims", op, 0)
     if cov.dim() != 2 + batch_dims or cov.shape[-1] != cov.shape[-2]:
         raise ValueError(
@@ -127,6 +129,8 @@ def covariance_of(
         raise TypeError(f"covariance_of(): argument 'fn' must be callable, got {type(fn).__name__}")
     _check_tensor(x, "x", "covariance_of")
     _check_tensor(cov_x, "cov_x", "covariance_of")
+    if cov_x.dtype != x.dtype:
+        raise TypeError(f"covariance_of(): argument 'cov_x' must have the dtype of 'x' ({x.dtype}), got {cov_x.dtype}")
     if cov_x.shape != (x.numel(), x.numel()):
         raise ValueError(
             f"covariance_of(): argument 'cov_x' must have shape ({x.numel()}, {x.numel()}) for x of shape "
@@ -139,7 +143,9 @@ def covariance_of(
             f"covariance_of(): argument 'fn' must return one tensor, got {type(y).__name__} "
             "(concatenate several outputs, e.g. torch.cat([a.flatten(), b.flatten()]))"
         )
-    J = transform(fn)(x).reshape(y.numel(), x.numel())
+    # under forward mode torch can promote a float32 tangent to float64 (a 0-dim tensor times a
+    # Python float): the Jacobian takes x's dtype
+    J = transform(fn)(x).reshape(y.numel(), x.numel()).to(cov_x.dtype)
     return y, J @ cov_x @ J.mT
 
 
@@ -200,13 +206,23 @@ def mahalanobis(x: Tensor, mean: Tensor, cov: Tensor, *, rank: Optional[int] = N
         tensor([1.])
     """
     _check_points(x, "x", mean, cov, "mahalanobis")
-    evals, evecs = torch.linalg.eigh(cov)  # ascending
-    rank = _numerical_rank(evals) if rank is None else _check_int(rank, "rank", "mahalanobis", 1, mean.shape[-1])
+    # in float64 whatever the dtype: float32 covariances with gauges (cov_F) have eigenvalues
+    # far below float32's resolution of the largest one
+    evals, evecs = torch.linalg.eigh(cov.to(torch.float64))  # ascending
+    if rank is None:
+        rank = _numerical_rank(evals, cov.dtype)
+    else:
+        rank = _check_int(rank, "rank", "mahalanobis", 1, mean.shape[-1])
+        if not bool(evals[-rank] > 0):
+            raise ValueError(
+                f"mahalanobis(): argument 'cov' has {int((evals > 0).sum())} positive eigenvalues, fewer than "
+                f"rank={rank} (a float32 covariance may not resolve its small eigenvalues: compute it in float64)"
+            )
     inv = torch.zeros_like(evals)
     if rank > 0:
         inv[-rank:] = 1.0 / evals[-rank:]
-    d = (x - mean) @ evecs
-    return (d.pow(2) * inv).sum(-1).sqrt()
+    d = (x.to(torch.float64) - mean.to(torch.float64)) @ evecs
+    return (d.pow(2) * inv).sum(-1).sqrt().to(x.dtype)
 
 
 def coverage(samples: Tensor, mean: Tensor, cov: Tensor, p: float = 0.75, *, rank: Optional[int] = None) -> float:
@@ -224,7 +240,7 @@ def coverage(samples: Tensor, mean: Tensor, cov: Tensor, p: float = 0.75, *, ran
     """
     _check_points(samples, "samples", mean, cov, "coverage", batched=True)
     if rank is None:
-        rank = _numerical_rank(torch.linalg.eigvalsh(cov))
+        rank = _numerical_rank(torch.linalg.eigvalsh(cov.to(torch.float64)), cov.dtype)
         if rank == 0:
             raise ValueError("coverage(): argument 'cov' is zero: no ellipse")
     rank = _check_int(rank, "rank", "coverage", 1, mean.shape[-1])

@@ -12,6 +12,7 @@ from torch_svdjac.geometry import (
     make_scene,
 )
 from torch_svdjac.geometry.epipolar import _null_vectors
+from torch_svdjac.geometry.scenes import intrinsics
 from torch_svdjac.uncertainty import coverage
 
 PAPER_EPIPOLES = ((526.0, 402.0), (458.123, 384.11))
@@ -255,3 +256,25 @@ def test_sigma_under_vmap():
     f = lambda sg: fundamental_with_covariance(s.points1[None], s.points2[None], sigma=sg)[1]  # noqa: E731
     covs = torch.func.vmap(f)(torch.tensor([0.5, 1.0], dtype=torch.float64))
     torch.testing.assert_close(covs[1], 4 * covs[0])
+
+
+def test_float32_refined_and_long_focal_epipoles():
+    """refine=True in float32 (it raised 'expected scalar type Double': torch gives a 0-dim
+    float32 tensor times a Python float a float64 tangent under forward mode), with cov_F close
+    to float64's (the pseudo-inverse's cut-off now suits float32's rounding); and the epipoles of
+    a float32 F at f = 10000 px (s_2 / s_1 ~ 6e-7: refused as rank below 2 before)."""
+    s = scene(50, seed=3)
+    p1, p2 = add_noise(s.points1, 0.5, generator=torch.Generator().manual_seed(0))[None], s.points2[None]
+    with torch.no_grad():
+        F64, C64 = fundamental_with_covariance(p1, p2, sigma=0.5, refine=True, iterations=10)
+        F32, C32 = fundamental_with_covariance(p1.float(), p2.float(), sigma=0.5, refine=True, iterations=10)
+    assert F32.dtype == torch.float32
+    assert float((F32.double() - F64).abs().max()) < 1e-4
+    assert float((C32.double() - C64).abs().max() / C64.abs().max()) < 1e-2
+    K = intrinsics(10000.0, (2000.0, 1500.0))
+    for seed in range(4):
+        sc = make_scene(n_points=50, K=K, image_size=(4000, 3000), generator=torch.Generator().manual_seed(seed))
+        F, C = fundamental_with_covariance(sc.points1[None].float(), sc.points2[None].float(), sigma=0.5)
+        e = epipoles_with_covariance(F, C).e1
+        e_ref = epipoles_with_covariance(*fundamental_with_covariance(sc.points1[None], sc.points2[None], sigma=0.5)).e1
+        assert float((e.double() - e_ref).abs().max() / e_ref.abs().max()) < 1e-2  # float32 conditioning: 1.2e-3 seen

@@ -77,7 +77,10 @@ def _check_points(points1, points2, weights, op: str) -> None:
 def _normalizing_transform(points: Tensor) -> Tensor:
     """Hartley's T (..., 3, 3): centroid to the origin, mean distance √2."""
     centroid = points.mean(-2)
-    scale = 2.0**0.5 / (points - centroid.unsqueeze(-2)).norm(dim=-1).mean(-1)
+    spread = (points - centroid.unsqueeze(-2)).norm(dim=-1).mean(-1)
+    # √2 as a tensor: under forward mode, torch gives a 0-dim float32 tensor times a Python
+    # float a float64 tangent, which then meets float32 tensors (refine=True failed in float32)
+    scale = torch.full_like(spread, 2.0**0.5) / spread
     zero, one = torch.zeros_like(scale), torch.ones_like(scale)
     rows = [
         torch.stack([scale, zero, -scale * centroid[..., 0]], -1),
@@ -306,7 +309,9 @@ def _refined_with_jacobian(p1: Tensor, p2: Tensor, w: Optional[Tensor], iteratio
     grad = torch.func.grad(cost)
     H = torch.func.jacfwd(grad)(theta, p1, p2)  # (9, 9), rank 7
     G1, G2 = torch.func.jacfwd(grad, argnums=(1, 2))(theta, p1, p2)  # (9, N, 2) each
-    dtheta = -torch.linalg.pinv(H, hermitian=True, rtol=1e-9) @ torch.cat([G1.reshape(9, -1), G2.reshape(9, -1)], 1)
+    # H has rank 7: its two gauge eigenvalues are rounding, ~1e-7 of the largest in float32
+    rtol = 1e-9 if H.dtype == torch.float64 else 1e-5
+    dtheta = -torch.linalg.pinv(H, hermitian=True, rtol=rtol) @ torch.cat([G1.reshape(9, -1), G2.reshape(9, -1)], 1)
     JF_theta = torch.func.jacrev(_refined_F)(theta, p1, p2)
     JF_1, JF_2 = torch.func.jacrev(_refined_F, argnums=(1, 2))(theta, p1, p2)
     J = JF_theta @ dtheta + torch.cat([JF_1.reshape(9, -1), JF_2.reshape(9, -1)], 1)
@@ -391,8 +396,13 @@ def _check_rank2(F: Tensor, op: str) -> None:
     """The epipoles need F's rank-2 part: s_2 well above rounding relative to s_1."""
     if F.shape[0] == 0:
         return
-    # pixel-coordinate F has s_2 / s_1 down to ~1e-5 (K's scale); a rank-1 F has ~eps
-    S = torch.linalg.svdvals(F.detach())
+    # Pixel-coordinate F has s_2 / s_1 down to ~1e-7 (K's scale: 1/f²), a rank-1 F ~eps: the
+    # check runs on F with rows, then columns, scaled to max |entry| 1, which keeps its rank
+    # and takes K's scale out.
+    G = F.detach()
+    G = G / G.abs().amax(-1, keepdim=True).clamp_min(torch.finfo(G.dtype).tiny)
+    G = G / G.abs().amax(-2, keepdim=True).clamp_min(torch.finfo(G.dtype).tiny)
+    S = torch.linalg.svdvals(G)
     low = ~(S[:, 1] > 16 * torch.finfo(F.dtype).eps * S[:, 0])
     if bool(low.any()):
         i = int(low.nonzero()[0, 0])
