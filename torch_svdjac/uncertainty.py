@@ -206,23 +206,28 @@ def mahalanobis(x: Tensor, mean: Tensor, cov: Tensor, *, rank: Optional[int] = N
         tensor([1.])
     """
     _check_points(x, "x", mean, cov, "mahalanobis")
+    return _mahalanobis(x, mean, cov, rank, "mahalanobis")[0]
+
+
+def _mahalanobis(x: Tensor, mean: Tensor, cov: Tensor, rank: Optional[int], op: str) -> Tuple[Tensor, int]:
+    """mahalanobis() after its checks, and the rank it used (one eigendecomposition)."""
     # in float64 whatever the dtype: float32 covariances with gauges (cov_F) have eigenvalues
     # far below float32's resolution of the largest one
     evals, evecs = torch.linalg.eigh(cov.to(torch.float64))  # ascending
     if rank is None:
         rank = _numerical_rank(evals, cov.dtype)
     else:
-        rank = _check_int(rank, "rank", "mahalanobis", 1, mean.shape[-1])
+        rank = _check_int(rank, "rank", op, 1, mean.shape[-1])
         if not bool(evals[-rank] > 0):
             raise ValueError(
-                f"mahalanobis(): argument 'cov' has {int((evals > 0).sum())} positive eigenvalues, fewer than "
+                f"{op}(): argument 'cov' has {int((evals > 0).sum())} positive eigenvalues, fewer than "
                 f"rank={rank} (a float32 covariance may not resolve its small eigenvalues: compute it in float64)"
             )
     inv = torch.zeros_like(evals)
     if rank > 0:
         inv[-rank:] = 1.0 / evals[-rank:]
     d = (x.to(torch.float64) - mean.to(torch.float64)) @ evecs
-    return (d.pow(2) * inv).sum(-1).sqrt().to(x.dtype)
+    return (d.pow(2) * inv).sum(-1).sqrt().to(x.dtype), rank
 
 
 def coverage(samples: Tensor, mean: Tensor, cov: Tensor, p: float = 0.75, *, rank: Optional[int] = None) -> float:
@@ -239,10 +244,7 @@ def coverage(samples: Tensor, mean: Tensor, cov: Tensor, p: float = 0.75, *, ran
         True
     """
     _check_points(samples, "samples", mean, cov, "coverage", batched=True)
-    if rank is None:
-        rank = _numerical_rank(torch.linalg.eigvalsh(cov.to(torch.float64)), cov.dtype)
-        if rank == 0:
-            raise ValueError("coverage(): argument 'cov' is zero: no ellipse")
-    rank = _check_int(rank, "rank", "coverage", 1, mean.shape[-1])
-    d = mahalanobis(samples, mean, cov, rank=rank)
+    d, rank = _mahalanobis(samples, mean, cov, rank, "coverage")
+    if rank == 0:
+        raise ValueError("coverage(): argument 'cov' is zero: no ellipse")
     return float((d <= chi2_radius(p, rank)).double().mean())

@@ -13,7 +13,11 @@ import torch
 from torch import Tensor
 from torch._C._functorch import is_batchedtensor
 
+from ..autograd import _plain_eager
 from ..linalg import svd
+from ._checks import check_finite as _check_finite
+from ._checks import check_nonzero
+from ._checks import empty as _empty
 
 __all__ = [
     "Epipoles",
@@ -170,6 +174,8 @@ def _null_vector(A: Tensor) -> Tensor:
     # N = 8 leaves the null vector outside the thin SVD: take it from the full V (D6).
     _, S, Vh = svd(A, full_matrices=A.shape[-2] < 9)
     v = Vh[..., 8, :]
+    if _plain_eager(A) and not (A.requires_grad and torch.is_grad_enabled()):
+        return v  # nothing differentiates it: the Gram matrix's SVD would be unused
     s = S.detach().to(torch.float64)
     s1, s8 = s[..., 0], s[..., 7]
     s9 = s[..., 8] if s.shape[-1] > 8 else torch.zeros_like(s8)
@@ -365,17 +371,6 @@ def _check_sigma(sigma, op: str) -> None:
         raise ValueError(f"{op}(): argument 'sigma' must be finite and >= 0, got {value!r}")
 
 
-def _empty(like: Tensor, *shape: int) -> Tensor:
-    """Zeros of an empty batch, attached to like's graph (so that backward through them runs)."""
-    return like.sum() * like.new_zeros(shape)
-
-
-def _check_finite(t: Tensor, name: str, op: str) -> None:
-    bad = ~torch.isfinite(t).flatten(1).all(1)
-    if bool(bad.any()):
-        raise ValueError(f"{op}(): argument '{name}' has non-finite values at batch index {int(bad.nonzero()[0])}")
-
-
 def _check_F(F: Tensor, cov_F: Tensor, op: str, names=("F", "cov_F")) -> None:
     if not isinstance(F, Tensor) or F.dim() != 3 or F.shape[-2:] != (3, 3):
         raise ValueError(f"{op}(): argument '{names[0]}' must have shape (B, 3, 3), got {tuple(getattr(F, 'shape', ()))}")
@@ -387,9 +382,7 @@ def _check_F(F: Tensor, cov_F: Tensor, op: str, names=("F", "cov_F")) -> None:
         raise TypeError(f"{op}(): argument '{names[1]}' must have the dtype of '{names[0]}' ({F.dtype}), got {cov_F.dtype}")
     _check_finite(F, names[0], op)
     _check_finite(cov_F, names[1], op)
-    zero = (F.detach() == 0).flatten(1).all(1)
-    if bool(zero.any()):
-        raise ValueError(f"{op}(): argument '{names[0]}' is zero at batch index {int(zero.nonzero()[0, 0])}")
+    check_nonzero(F, names[0], op)
 
 
 def _check_rank2(F: Tensor, op: str) -> None:

@@ -20,6 +20,10 @@ from torch import Tensor
 
 from ..linalg import svd
 from ..uncertainty import _check_int
+from ._checks import check_finite as _check_finite
+from ._checks import check_invertible
+from ._checks import check_nonzero as _check_nonzero
+from ._checks import first_bad as _first_bad
 
 __all__ = ["kruppa_residuals", "self_calibrate"]
 
@@ -55,32 +59,6 @@ def _check_float(x, name: str, op: str) -> None:
         raise TypeError(f"{op}(): argument '{name}' must be a floating-point tensor, got {type(x).__name__}")
     if not x.is_floating_point():
         raise TypeError(f"{op}(): argument '{name}' must be a floating-point tensor, got {x.dtype}")
-
-
-def _first_bad(bad: Tensor) -> str:
-    """The first True index of a boolean tensor of batch dims, as a string: '3' or '(1, 2)'."""
-    i = tuple(int(j) for j in bad.nonzero()[0])
-    return str(i[0]) if len(i) == 1 else f"({', '.join(map(str, i))})"
-
-
-def _check_finite(x: Tensor, name: str, op: str, batch_dims: int) -> None:
-    """ValueError naming the first batch index (of the leading ``batch_dims``) with a NaN or Inf."""
-    if batch_dims == 0:
-        if not bool(torch.isfinite(x).all()):
-            raise ValueError(f"{op}(): argument '{name}' has non-finite values")
-        return
-    bad = ~torch.isfinite(x).flatten(batch_dims).all(-1)
-    if bool(bad.any()):
-        raise ValueError(f"{op}(): argument '{name}' has non-finite values at batch index {_first_bad(bad)}")
-
-
-def _check_nonzero(x: Tensor, name: str, op: str) -> Tensor:
-    """The max-abs scale ``(*batch)`` of the (3, 3) matrices ``x``; ValueError if one is zero."""
-    scale = x.detach().abs().amax((-2, -1))
-    if bool((scale == 0).any()):
-        where = f" at batch index {_first_bad(scale == 0)}" if scale.dim() else ""
-        raise ValueError(f"{op}(): argument '{name}' is zero{where}")
-    return scale
 
 
 def kruppa_residuals(F: Tensor, K: Tensor) -> Tensor:
@@ -120,11 +98,7 @@ def kruppa_residuals(F: Tensor, K: Tensor) -> Tensor:
     # entries changes neither them nor their derivatives, and keeps |F| and K Kᵀ from under- or
     # overflowing (F ~ 1e-300, K ~ 1e200).
     K = K / K_scale[..., None, None]
-    sv = torch.linalg.svdvals(K.detach())
-    singular = sv[..., -1] <= torch.finfo(K.dtype).eps * sv[..., 0]
-    if bool(singular.any()):
-        where = f" at batch index {_first_bad(singular)}" if singular.dim() else ""
-        raise ValueError(f"{op}(): argument 'K' is singular{where} (condition number above 1/eps)")
+    check_invertible(K, "K", op)
     return torch.func.vmap(_residuals_one)((F / F_scale[:, None, None]).flatten(-2), K.expand(F.shape[0], 3, 3))
 
 

@@ -14,7 +14,10 @@ import torch
 from torch import Tensor
 
 from ..linalg import svd
-from .epipolar import _check_F, _check_finite, _empty, normalize_fundamental
+from ._checks import check_finite as _check_finite
+from ._checks import check_invertible
+from ._checks import empty as _empty
+from .epipolar import _check_F, normalize_fundamental
 from .scenes import skew
 
 __all__ = [
@@ -85,11 +88,7 @@ def _check_K(K, name: str, like: Tensor, op: str) -> Tensor:
         raise TypeError(f"{op}(): argument '{name}' must have dtype {like.dtype}, got {K.dtype}")
     K = K.expand(B, 3, 3)
     _check_finite(K, name, op)
-    if B > 0:
-        S = torch.linalg.svdvals(K.detach())
-        low = ~(S[:, 2] > 16 * torch.finfo(K.dtype).eps * S[:, 0])  # s_3 / s_1 ~ 1 / f for a pinhole K
-        if bool(low.any()):
-            raise ValueError(f"{op}(): argument '{name}' is singular at batch index {int(low.nonzero()[0, 0])}")
+    check_invertible(K, name, op)
     return K
 
 
