@@ -1,8 +1,26 @@
-"""Argument checks shared by the geometry modules (messages name the argument and the batch index)."""
+"""Argument checks shared by the geometry modules (messages name the argument and the batch index).
+
+The checks look at values, which ``torch.func.vmap`` hides from Python control flow: they run on
+:func:`values`, the tensor beneath torch.func's wrappers, so that they hold under vmap too (as
+torch's own linalg checks do). A batch index then starts with the dims of the enclosing vmaps.
+"""
 from __future__ import annotations
 
 import torch
 from torch import Tensor
+from torch._C._functorch import get_unwrapped, is_batchedtensor, is_functorch_wrapped_tensor, maybe_get_bdim
+
+
+def values(x: Tensor) -> Tensor:
+    """x's values, detached, as a plain tensor: beneath torch.func's wrappers (vmap, grad,
+    jvp levels), with the batch dim of each enclosing vmap in front, outermost first."""
+    x = x.detach()
+    while is_functorch_wrapped_tensor(x):
+        if is_batchedtensor(x):
+            x = get_unwrapped(x).movedim(maybe_get_bdim(x), 0)
+        else:
+            x = get_unwrapped(x)
+    return x
 
 
 def first_bad(bad: Tensor) -> str:
@@ -17,17 +35,19 @@ def _where(bad: Tensor) -> str:
 
 def check_finite(x: Tensor, name: str, op: str, batch_dims: int = 1) -> None:
     """ValueError naming the first batch index (of the leading ``batch_dims``) with a NaN or Inf."""
-    bad = ~torch.isfinite(x).flatten(batch_dims).all(-1) if batch_dims else ~torch.isfinite(x).all()
+    v = values(x)
+    batch_dims += v.dim() - x.dim()
+    bad = ~torch.isfinite(v).flatten(batch_dims).all(-1) if batch_dims else ~torch.isfinite(v).all()
     if bool(bad.any()):
         raise ValueError(f"{op}(): argument '{name}' has non-finite values{_where(bad)}")
 
 
 def check_nonzero(x: Tensor, name: str, op: str) -> Tensor:
     """The max-abs scale ``(*batch)`` of the matrices ``x (*batch, m, n)``; ValueError if one is zero."""
-    scale = x.detach().abs().amax((-2, -1))
-    if bool((scale == 0).any()):
-        raise ValueError(f"{op}(): argument '{name}' is zero{_where(scale == 0)}")
-    return scale
+    zero = values(x).abs().amax((-2, -1)) == 0
+    if bool(zero.any()):
+        raise ValueError(f"{op}(): argument '{name}' is zero{_where(zero)}")
+    return x.detach().abs().amax((-2, -1))
 
 
 def check_invertible(K: Tensor, name: str, op: str) -> None:
@@ -35,7 +55,7 @@ def check_invertible(K: Tensor, name: str, op: str) -> None:
     (a pinhole K has s_3 / s_1 ~ 1 / f, far above that)."""
     if K.numel() == 0:
         return
-    S = torch.linalg.svdvals(K.detach())
+    S = torch.linalg.svdvals(values(K))
     singular = ~(S[..., 2] > 16 * torch.finfo(K.dtype).eps * S[..., 0])
     if bool(singular.any()):
         raise ValueError(f"{op}(): argument '{name}' is singular{_where(singular)}")

@@ -11,12 +11,11 @@ from typing import NamedTuple, Optional, Tuple
 
 import torch
 from torch import Tensor
-from torch._C._functorch import is_batchedtensor
 
 from ..autograd import _plain_eager
 from ..linalg import svd
 from ._checks import check_finite as _check_finite
-from ._checks import check_nonzero
+from ._checks import check_nonzero, first_bad, values
 from ._checks import empty as _empty
 
 __all__ = [
@@ -60,19 +59,21 @@ def _check_points(points1, points2, weights, op: str) -> None:
         return
     # F is determined only if the design matrix has rank 8: at least 8 correspondences in
     # general position (not fewer distinct ones, not all on a line or in too few with weight)
+    p1, p2 = values(points1), values(points2)
+    w = None if weights is None else values(weights)
     with torch.no_grad():
-        spread = (points1 - points1.mean(-2, keepdim=True)).abs().amax((-2, -1)).minimum(
-            (points2 - points2.mean(-2, keepdim=True)).abs().amax((-2, -1)))
+        spread = (p1 - p1.mean(-2, keepdim=True)).abs().amax((-2, -1)).minimum(
+            (p2 - p2.mean(-2, keepdim=True)).abs().amax((-2, -1)))
         flat = ~(spread > 0)
         if bool(flat.any()):
-            raise ValueError(f"{op}(): all points of an image coincide at batch index {int(flat.nonzero()[0, 0])}")
+            raise ValueError(f"{op}(): all points of an image coincide at batch index {first_bad(flat)}")
         # structural rank deficiency leaves s_8 at rounding level (about 0.01 eps s_1 here),
         # while genuine minimal float32 samples reach s_8 ~ 70 eps s_1
-        S = torch.linalg.svdvals(_design(points1, points2, weights)[0])
-        low = ~(S[:, 7] > 16 * torch.finfo(S.dtype).eps * S[:, 0])
+        S = torch.linalg.svdvals(_design(p1, p2, None if w is None else w.expand(p1.shape[:-1]))[0])
+        low = ~(S[..., 7] > 16 * torch.finfo(S.dtype).eps * S[..., 0])
         if bool(low.any()):
             raise ValueError(
-                f"{op}(): the correspondences are degenerate at batch index {int(low.nonzero()[0, 0])} (the design "
+                f"{op}(): the correspondences are degenerate at batch index {first_bad(low)} (the design "
                 "matrix has rank below 8: fewer than 8 distinct correspondences with non-zero weight, or a "
                 "degenerate configuration): F is not determined"
             )
@@ -351,15 +352,16 @@ def _null_vectors(Fflat: Tensor) -> Tuple[Tensor, Tensor]:
 
 
 def _check_sigma(sigma, op: str) -> None:
-    """sigma: a finite real >= 0: a number, or a one-element tensor or array (a tensor under
-    torch.func.vmap is not checked: its values are not available)."""
+    """sigma: a finite real >= 0: a number, or a one-element tensor or array."""
     if isinstance(sigma, Tensor):
         if sigma.numel() != 1 or sigma.is_complex() or sigma.dtype == torch.bool:
             raise TypeError(f"{op}(): argument 'sigma' must be a real number or a one-element real tensor, "
                             f"got a {sigma.dtype} tensor of shape {tuple(sigma.shape)}")
-        if is_batchedtensor(sigma):
-            return
-        value = float(sigma.detach())
+        v = values(sigma)  # under torch.func.vmap: every mapped sigma
+        if not bool((torch.isfinite(v) & (v >= 0)).all()):
+            bad = v[~(torch.isfinite(v) & (v >= 0))].flatten()[0]
+            raise ValueError(f"{op}(): argument 'sigma' must be finite and >= 0, got {float(bad)!r}")
+        return
     elif isinstance(sigma, (bool, str, bytes)) or not hasattr(type(sigma), "__float__"):
         raise TypeError(f"{op}(): argument 'sigma' must be a real number, got {type(sigma).__name__}")
     else:
@@ -392,15 +394,14 @@ def _check_rank2(F: Tensor, op: str) -> None:
     # Pixel-coordinate F has s_2 / s_1 down to ~1e-7 (K's scale: 1/f²), a rank-1 F ~eps: the
     # check runs on F with rows, then columns, scaled to max |entry| 1, which keeps its rank
     # and takes K's scale out.
-    G = F.detach()
+    G = values(F)
     G = G / G.abs().amax(-1, keepdim=True).clamp_min(torch.finfo(G.dtype).tiny)
     G = G / G.abs().amax(-2, keepdim=True).clamp_min(torch.finfo(G.dtype).tiny)
     S = torch.linalg.svdvals(G)
-    low = ~(S[:, 1] > 16 * torch.finfo(F.dtype).eps * S[:, 0])
+    low = ~(S[..., 1] > 16 * torch.finfo(F.dtype).eps * S[..., 0])
     if bool(low.any()):
-        i = int(low.nonzero()[0, 0])
-        raise ValueError(f"{op}(): argument 'F' has rank below 2 at batch index {i} (singular values "
-                         f"{[float(x) for x in S[i]]}): its epipoles are not defined")
+        raise ValueError(f"{op}(): argument 'F' has rank below 2 at batch index {first_bad(low)} (singular values "
+                         f"{[float(x) for x in S[tuple(low.nonzero()[0])]]}): its epipoles are not defined")
 
 
 def epipoles_with_covariance(F: Tensor, cov_F: Tensor) -> Epipoles:

@@ -15,7 +15,7 @@ from torch import Tensor
 
 from ..linalg import svd
 from ._checks import check_finite as _check_finite
-from ._checks import check_invertible
+from ._checks import check_invertible, first_bad, values
 from ._checks import empty as _empty
 from .epipolar import _check_F, normalize_fundamental
 from .scenes import skew
@@ -214,12 +214,12 @@ def _check_pose_inputs(E, points1, points2, op):
     if E.shape[0] == 0:
         return
     # the pose needs the rank-2 part of E: s_2 well above rounding relative to s_1
-    S = torch.linalg.svdvals(E.detach())
-    low = S[:, 1] <= 1e3 * torch.finfo(E.dtype).eps * S[:, 0]
+    S = torch.linalg.svdvals(values(E))
+    low = S[..., 1] <= 1e3 * torch.finfo(E.dtype).eps * S[..., 0]
     if bool(low.any()):
         raise ValueError(
-            f"{op}(): argument 'E' has rank below 2 at batch index {int(low.nonzero()[0, 0])} (singular values "
-            f"{[round(float(x), 6) for x in S[int(low.nonzero()[0, 0])]]}): no relative pose"
+            f"{op}(): argument 'E' has rank below 2 at batch index {first_bad(low)} (singular values "
+            f"{[round(float(x), 6) for x in S[tuple(low.nonzero()[0])]]}): no relative pose"
         )
 
 
