@@ -84,3 +84,24 @@ def test_heads_in_float32_match_float64(data, exact):
         for a, b in zip(got, ref):
             assert a.dtype == torch.float32
             assert float((a.double() - b).abs().max()) <= 5e-3 * float(b.abs().max()), type(head).__name__
+
+
+@pytest.mark.parametrize("make_head", [lambda s: FundamentalCovarianceHead(0.5), lambda s: EpipoleCovarianceHead(0.5),
+                                       lambda s: RelativePoseCovarianceHead(s.K1, s.K2, 0.5)], ids=["F", "epipoles", "pose"])
+def test_heads_inside_torch_compile(data, make_head):
+    """A model that holds a head compiles (the covariances run eagerly inside it: Dynamo failed
+    with an internal error on their vmap(jacrev(.)) through the SVD), with eager's values and
+    gradients."""
+    s, noisy1, w = data
+    head = make_head(s)
+    model = lambda a, b, c: [x.square().sum() for x in head(a * 1.0, b, c)]  # noqa: E731
+    compiled = torch.compile(model, backend="aot_eager")
+    p1, p2, wt = inputs(s, noisy1, w, exact=False)
+    ref = model(p1, p2, wt)
+    out = compiled(p1, p2, wt)
+    for r, o in zip(ref, out):
+        torch.testing.assert_close(o, r, rtol=1e-12, atol=0)
+    g_ref = torch.autograd.grad(sum(ref), (p1, wt))
+    g_out = torch.autograd.grad(sum(out), (p1, wt))
+    for r, o in zip(g_ref, g_out):
+        torch.testing.assert_close(o, r, rtol=1e-10, atol=1e-12)

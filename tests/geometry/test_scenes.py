@@ -47,6 +47,12 @@ BAD = {  # make_scene keyword arguments -> (exception, message)
     "focal zero": (dict(focal=0.0), ValueError, "argument 'focal' must be finite and positive"),
     "focal NaN": (dict(focal=math.nan), ValueError, "argument 'focal' must be finite and positive"),
     "epipoles NaN": (dict(epipoles=((math.nan, 1.0), (2.0, 3.0))), ValueError, "argument 'epipoles' must be finite"),
+    "epipoles one": (dict(epipoles=((1.0, 2.0),)), TypeError, r"argument 'epipoles' must be a pair \(e1, e2\)"),
+    "epipoles short": (dict(epipoles=((1.0, 2.0), (3.0,))), TypeError, r"argument 'epipoles' must be a pair \(x, y\) of numbers"),
+    "epipoles string": (dict(epipoles="ab"), TypeError, r"argument 'epipoles' must be a pair \(e1, e2\)"),
+    "dtype int": (dict(dtype=torch.int64), TypeError, "argument 'dtype' must be torch.float32 or torch.float64"),
+    "dtype half": (dict(dtype=torch.float16), TypeError, "argument 'dtype' must be torch.float32 or torch.float64"),
+    "dtype string": (dict(dtype="float64"), TypeError, "argument 'dtype' must be torch.float32 or torch.float64"),
     "n_points float": (dict(n_points=2.5), TypeError, "argument 'n_points' must be an int"),
     "n_points zero": (dict(n_points=0), ValueError, "argument 'n_points' must be positive, got 0"),
 }
@@ -58,6 +64,11 @@ def test_make_scene_rejects_bad_arguments(case):
     kwargs = {"n_points": 10, **kwargs}
     with deadline(), pytest.raises(error, match=message):
         make_scene(generator=torch.Generator().manual_seed(0), **kwargs)
+
+
+def test_make_scene_rejects_a_bad_generator():
+    with pytest.raises(TypeError, match="argument 'generator' must be a torch.Generator or None, got int"):
+        make_scene(n_points=10, generator=5)
 
 
 def test_make_scene_gives_up_on_a_tiny_common_field_of_view():

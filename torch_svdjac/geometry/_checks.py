@@ -15,6 +15,8 @@ def values(x: Tensor) -> Tensor:
     """x's values, detached, as a plain tensor: beneath torch.func's wrappers (vmap, grad,
     jvp levels), with the batch dim of each enclosing vmap in front, outermost first."""
     x = x.detach()
+    if torch.compiler.is_compiling():
+        return x  # Dynamo traces torch.func's transforms itself, and not the calls below
     while is_functorch_wrapped_tensor(x):
         if is_batchedtensor(x):
             x = get_unwrapped(x).movedim(maybe_get_bdim(x), 0)
@@ -64,3 +66,11 @@ def check_invertible(K: Tensor, name: str, op: str) -> None:
 def empty(like: Tensor, *shape: int) -> Tensor:
     """Zeros of an empty batch, attached to like's graph (so that backward through them runs)."""
     return like.sum() * like.new_zeros(shape)
+
+
+def eager_under_compile(fn):
+    """Runs ``fn`` eagerly inside ``torch.compile`` (a graph break; ``fullgraph=True`` refuses it).
+    For the functions that take covariances by ``vmap(jacrev(...))`` through the SVD: Dynamo
+    replaces an autograd.Function with its own template, which has no vmap rule, and then
+    fails with an internal error instead of falling back (measured with torch 2.15)."""
+    return torch.compiler.disable(fn)

@@ -16,6 +16,7 @@ from ..autograd import _plain_eager
 from ..linalg import svd
 from ._checks import check_finite as _check_finite
 from ._checks import check_nonzero, first_bad, values
+from ._checks import eager_under_compile as _eager_under_compile
 from ._checks import empty as _empty
 
 __all__ = [
@@ -190,6 +191,7 @@ def _null_vector(A: Tensor) -> Tensor:
     return v.detach() + step.to(A.dtype)
 
 
+@_eager_under_compile
 def fundamental_with_covariance(
     points1: Tensor,
     points2: Tensor,
@@ -404,6 +406,7 @@ def _check_rank2(F: Tensor, op: str) -> None:
                          f"{[float(x) for x in S[tuple(low.nonzero()[0])]]}): its epipoles are not defined")
 
 
+@_eager_under_compile
 def epipoles_with_covariance(F: Tensor, cov_F: Tensor) -> Epipoles:
     r"""Epipoles in pixels (third coordinate normalised to 1) and their covariances
     ``Λ_e = J Λ_F Jᵀ`` (paper §3.2) with ``J`` through the SVD of F by ``torch.func.jacrev``.
@@ -439,6 +442,7 @@ def _tangent_basis(e: Tensor) -> Tensor:
     return Q[:, 1:3]
 
 
+@_eager_under_compile
 def epipoles_on_sphere_with_covariance(F: Tensor, cov_F: Tensor) -> SphereEpipoles:
     r"""Epipoles as unit vectors (sign: largest-magnitude coordinate positive) with 2×2
     covariances in their tangent planes: finite for epipoles at infinity (rectified stereo,

@@ -16,6 +16,7 @@ from torch import Tensor
 from ..linalg import svd
 from ._checks import check_finite as _check_finite
 from ._checks import check_invertible, first_bad, values
+from ._checks import eager_under_compile as _eager_under_compile
 from ._checks import empty as _empty
 from .epipolar import _check_F, normalize_fundamental
 from .scenes import skew
@@ -223,6 +224,7 @@ def _check_pose_inputs(E, points1, points2, op):
         )
 
 
+@_eager_under_compile
 def motion_with_covariance(E: Tensor, cov_E: Tensor, points1: Tensor, points2: Tensor, K1: Tensor, K2: Tensor) -> RelativePose:
     r"""Relative pose from an essential matrix, with first-order covariances (paper §3.3).
 

@@ -150,6 +150,14 @@ def make_scene(
         raise ValueError(f"make_scene(): argument 'n_points' must be positive, got {n_points}")
     if not all(v > 0 for v in _check_pair(image_size, "image_size", "(width, height)")):
         raise ValueError(f"make_scene(): argument 'image_size' must be positive, got {image_size!r}")
+    if dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"make_scene(): argument 'dtype' must be torch.float32 or torch.float64, got {dtype!r}")
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise TypeError(f"make_scene(): argument 'generator' must be a torch.Generator or None, got {type(generator).__name__}")
+    if epipoles is not None:
+        if not isinstance(epipoles, (tuple, list)) or len(epipoles) != 2:
+            raise TypeError(f"make_scene(): argument 'epipoles' must be a pair (e1, e2) of pixel positions, got {epipoles!r}")
+        epipoles = tuple(_check_pair(e, "epipoles", "(x, y)") for e in epipoles)
     near, far = _check_pair(depth, "depth", "(near, far)")
     if not 0 < near < far:
         raise ValueError(f"make_scene(): argument 'depth' must satisfy 0 < near < far, got {depth!r}")
@@ -172,9 +180,7 @@ def make_scene(
         K = K.to(dtype)
     Kinv = torch.linalg.inv(K)
     if epipoles is not None:
-        e1, e2 = (torch.tensor([float(e[0]), float(e[1]), 1.0], dtype=dtype) for e in epipoles)
-        if not bool(torch.isfinite(torch.stack([e1, e2])).all()):
-            raise ValueError(f"make_scene(): argument 'epipoles' must be finite, got {epipoles!r}")
+        e1, e2 = (torch.tensor([e[0], e[1], 1.0], dtype=dtype) for e in epipoles)
         t = Kinv @ e2
         t = t / t.norm()  # forward motion: e2 = K t
         d1 = Kinv @ e1
