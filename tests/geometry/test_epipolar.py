@@ -251,6 +251,34 @@ def test_sigma_forms(sigma):
     torch.testing.assert_close(cov, ref)
 
 
+def test_sigma_shapes_and_arrays():
+    """A one-element sigma of any shape leaves cov_F (B, 9, 9) (a (1, 1, 1, 1) tensor made it
+    (1, 1, 9, 9)); numpy arrays and scalars are taken (a 1-element array was refused)."""
+    import numpy as np
+
+    s = scene(12)
+    _, ref = fundamental_with_covariance(s.points1[None], s.points2[None], sigma=0.5)
+    for sigma in (torch.full((1, 1, 1, 1), 0.5, dtype=torch.float64), np.array([0.5]), np.float32(0.5), np.array(0.5)):
+        _, cov = fundamental_with_covariance(s.points1[None], s.points2[None], sigma=sigma)
+        torch.testing.assert_close(cov, ref)
+    with pytest.raises(TypeError, match="argument 'sigma' must be a real number or a one-element real tensor"):
+        fundamental_with_covariance(s.points1[None], s.points2[None], sigma=np.array([0.5, 1.0]))
+
+
+def test_refine_and_iterations_are_checked():
+    """iterations = -1 ran silently, True was taken, 2.5 raised range()'s TypeError; refine="no"
+    (truthy) refined."""
+    s = scene(12)
+    p1, p2 = s.points1[None], s.points2[None]
+    with pytest.raises(ValueError, match="argument 'iterations' must be >= 0, got -1"):
+        fundamental_with_covariance(p1, p2, refine=True, iterations=-1)
+    for bad in (True, 2.5):
+        with pytest.raises(TypeError, match="argument 'iterations' must be an int"):
+            fundamental_with_covariance(p1, p2, refine=True, iterations=bad)
+    with pytest.raises(TypeError, match="argument 'refine' must be a bool, got str"):
+        fundamental_with_covariance(p1, p2, refine="no")
+
+
 def test_sigma_under_vmap():
     s = scene(12)
     f = lambda sg: fundamental_with_covariance(s.points1[None], s.points2[None], sigma=sg)[1]  # noqa: E731

@@ -105,3 +105,21 @@ def test_heads_inside_torch_compile(data, make_head):
     g_out = torch.autograd.grad(sum(out), (p1, wt))
     for r, o in zip(g_ref, g_out):
         torch.testing.assert_close(o, r, rtol=1e-10, atol=1e-12)
+
+
+def test_head_constructors_check_their_arguments():
+    """K1/K2 were taken unchecked (None: AttributeError on .clone; a 4x4 K failed only in
+    forward), and EpipoleCovarianceHead's sigma error named FundamentalCovarianceHead."""
+    K = make_scene(n_points=10).K1
+    with pytest.raises(TypeError, match=r"RelativePoseCovarianceHead\(\): argument 'K1' must be a float32 or float64 tensor, got NoneType"):
+        RelativePoseCovarianceHead(None, K)
+    with pytest.raises(ValueError, match=r"argument 'K2' must have shape \(3, 3\) or \(B, 3, 3\), got \(4, 4\)"):
+        RelativePoseCovarianceHead(K, torch.eye(4, dtype=K.dtype))
+    with pytest.raises(ValueError, match="argument 'K1' is singular"):
+        RelativePoseCovarianceHead(torch.zeros(3, 3, dtype=K.dtype).index_fill_(0, torch.tensor([0]), 1.0), K)
+    with pytest.raises(ValueError, match="argument 'K2' has non-finite values"):
+        RelativePoseCovarianceHead(K, K * float("nan"))
+    with pytest.raises(ValueError, match=r"EpipoleCovarianceHead\(\): argument 'sigma' must be finite and >= 0, got -1.0"):
+        EpipoleCovarianceHead(-1.0)
+    with pytest.raises(ValueError, match=r"RelativePoseCovarianceHead\(\): argument 'sigma'"):
+        RelativePoseCovarianceHead(K, K, sigma=float("inf"))

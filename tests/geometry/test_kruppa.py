@@ -203,3 +203,14 @@ def test_self_calibrate_refuses_a_non_finite_start():
     Fs = torch.stack([skew(torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)), three_fs()[0]])[None]
     with pytest.raises(ValueError, match="the Kruppa residuals of problem 0 are not finite at the starting intrinsics"):
         self_calibrate(Fs, image_size=(640, 480), init=torch.eye(3, dtype=torch.float64))
+
+
+def test_kruppa_residuals_of_an_empty_batch():
+    """B = 0 gives (0, 3), attached to F's graph, as the other geometry functions do (it raised
+    IndexError: torch.func.vmap does not map over an empty batch)."""
+    K = make_scene(n_points=10).K1
+    F = torch.zeros(0, 3, 3, dtype=torch.float64, requires_grad=True)
+    r = kruppa_residuals(F, K)
+    assert r.shape == (0, 3)
+    r.sum().backward()
+    assert F.grad.shape == (0, 3, 3)

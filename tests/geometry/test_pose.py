@@ -226,6 +226,51 @@ def test_rotation_vector_round_trip_and_covariance(gen):
         rotation_vector(R_ref, torch.eye(2))
 
 
+@pytest.mark.parametrize("gap", [1e-3, 1e-6, 1e-9, 0.0])
+def test_rotation_vector_near_pi(gap):
+    """Angles up to π: the acos form gave |ω| = 0.149 at π - 1e-9 and 0 at π (a rotation by π
+    returned about zero), 5.6e-4 off at π - 1e-6. Also under vmap and against kornia's convention
+    at π exactly (the sign of ω is free there)."""
+    from torch_svdjac.geometry.scenes import skew
+
+    I = torch.eye(3, dtype=torch.float64)
+    w = (torch.pi - gap) * torch.tensor([1.0, 2.0, 2.0], dtype=torch.float64) / 3
+    R = torch.linalg.matrix_exp(skew(w))
+    got = rotation_vector(R, I)
+    if gap == 0.0:
+        got = got * torch.sign(got[0])  # ±ω: the same rotation
+    torch.testing.assert_close(got, w, atol=1e-12, rtol=0)
+    torch.testing.assert_close(torch.func.vmap(lambda r: rotation_vector(r, I))(R[None]), rotation_vector(R, I)[None])
+    half_turn = rotation_vector(torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64)), I)
+    torch.testing.assert_close(half_turn.abs(), torch.tensor([torch.pi, 0.0, 0.0], dtype=torch.float64))
+
+
+def test_rotation_vector_gradients_finite_under_anomaly_mode():
+    """At R = R_ref (e.g. a noise-free pose against the truth) acos's backward gave NaN, which the
+    clamp hid unless anomaly detection was on; ∂ω/∂R there is the vee map."""
+    I = torch.eye(3, dtype=torch.float64)
+    R = I.clone().requires_grad_()
+    with torch.autograd.detect_anomaly(check_nan=True):
+        J = torch.autograd.functional.jacobian(lambda r: rotation_vector(r, I), R)
+    vee = torch.zeros(3, 3, 3, dtype=torch.float64)
+    vee[0, 2, 1], vee[0, 1, 2], vee[1, 0, 2], vee[1, 2, 0], vee[2, 1, 0], vee[2, 0, 1] = 0.5, -0.5, 0.5, -0.5, 0.5, -0.5
+    torch.testing.assert_close(J, vee)
+
+
+def test_points_dtype_is_checked():
+    """float32 or integer points with a float64 E raised torch's 'expected scalar type' deep inside."""
+    s = scene(0)
+    E = (s.K2.T @ s.F @ s.K1)[None]
+    p1, p2 = s.points1[None], s.points2[None]
+    C = torch.zeros(1, 9, 9, dtype=torch.float64)
+    with pytest.raises(TypeError, match=r"relative_pose\(\): argument 'points1' must have the dtype of 'E'"):
+        relative_pose(E, p1.float(), p2.float(), s.K1, s.K2)
+    with pytest.raises(TypeError, match="argument 'points2' must be a float32 or float64 tensor, got torch.int64"):
+        motion_with_covariance(E, C, p1, p2.long(), s.K1, s.K2)
+    with pytest.raises(TypeError, match="argument 'points1' must be a float32 or float64 tensor, got list"):
+        relative_pose(E, [[0.0, 0.0]], p2, s.K1, s.K2)
+
+
 def test_bad_input():
     s = scene(0)
     E = torch.eye(3, dtype=torch.float64)[None]

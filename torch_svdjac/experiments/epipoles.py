@@ -107,7 +107,7 @@ def report(result: Dict) -> str:
     ]
     for r in result["rows"]:
         lines.append(
-            f"| {r['sigma']:.1f} | {r['e1_statistical']:.3f} | {r['e1_analytical']:.3f} | {r['e1_trace_ratio']:.2f} | "
+            f"| {r['sigma']:g} | {r['e1_statistical']:.3f} | {r['e1_analytical']:.3f} | {r['e1_trace_ratio']:.2f} | "
             f"{r['e2_statistical']:.3f} | {r['e2_analytical']:.3f} | {r['e2_trace_ratio']:.2f} |"
         )
     lines += [""] + [f"![{name}]({name})" for name in result["figures"]] + [""]

@@ -111,7 +111,7 @@ def report(result: Dict) -> str:
     ]
     for r in result["rows"]:
         lines.append(
-            f"| {r['sigma']:.1f} | {r['R_statistical']:.3f} | {r['R_analytical']:.3f} | {r['R_trace_ratio']:.2f} | "
+            f"| {r['sigma']:g} | {r['R_statistical']:.3f} | {r['R_analytical']:.3f} | {r['R_trace_ratio']:.2f} | "
             f"{r['R_rms_deg']:.3f} | {r['t_statistical']:.3f} | {r['t_analytical']:.3f} | {r['t_trace_ratio']:.2f} | "
             f"{r['t_rms_deg']:.3f} | {r['wrong_branch']} |"
         )

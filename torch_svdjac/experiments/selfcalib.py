@@ -131,6 +131,6 @@ def report(result: Dict) -> str:
             w, u = r[f"{p}_weighted_mean"], r[f"{p}_unweighted_mean"]
             # below 1e-9 both are exact up to rounding: a ratio would be noise
             cells.append(f"{w:.4f} / {u:.4f} ({w / u:.2f})" if max(w, u) > 1e-9 else f"{w:.0e} / {u:.0e}")
-        lines.append(f"| {r['sigma']:.1f} | " + " | ".join(cells) + " |")
+        lines.append(f"| {r['sigma']:g} | " + " | ".join(cells) + " |")
     lines += [""] + [f"![{name}]({name})" for name in result["figures"]] + [""]
     return "\n".join(lines)

@@ -9,11 +9,13 @@ from __future__ import annotations
 import math
 from typing import NamedTuple, Optional, Tuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from ..autograd import _plain_eager
 from ..linalg import svd
+from ..uncertainty import _check_int
 from ._checks import check_finite as _check_finite
 from ._checks import check_nonzero, first_bad, values
 from ._checks import eager_under_compile as _eager_under_compile
@@ -227,8 +229,12 @@ def fundamental_with_covariance(
         >>> F.shape, cov.shape
         (torch.Size([1, 3, 3]), torch.Size([1, 9, 9]))
     """
-    _check_points(points1, points2, weights, "fundamental_with_covariance")
-    _check_sigma(sigma, "fundamental_with_covariance")
+    op = "fundamental_with_covariance"
+    _check_points(points1, points2, weights, op)
+    sigma = _check_sigma(sigma, op)
+    if not isinstance(refine, bool):
+        raise TypeError(f"{op}(): argument 'refine' must be a bool, got {type(refine).__name__}")
+    iterations = _check_int(iterations, "iterations", op, 0)
     B, N, _ = points1.shape
     if B == 0:  # torch.func.vmap does not map over an empty batch
         return _empty(points1, 0, 3, 3), _empty(points1, 0, 9, 9)
@@ -353,26 +359,31 @@ def _null_vectors(Fflat: Tensor) -> Tuple[Tensor, Tensor]:
     return Vh[2], U[:, 2]
 
 
-def _check_sigma(sigma, op: str) -> None:
-    """sigma: a finite real >= 0: a number, or a one-element tensor or array."""
+def _check_sigma(sigma, op: str, name: str = "sigma"):
+    """sigma: a finite real >= 0: a number, or a one-element tensor or array. Returns it as a
+    float, or as a 0-dim tensor (so that it keeps the covariances' shape)."""
+    if not isinstance(sigma, Tensor) and hasattr(sigma, "__array__") and not isinstance(sigma, (str, bytes)):
+        sigma = torch.as_tensor(np.asarray(sigma))  # numpy arrays and scalars
+        if sigma.numel() == 1 and sigma.dtype != torch.bool and not sigma.is_complex():
+            sigma = float(sigma.reshape(()))
     if isinstance(sigma, Tensor):
         if sigma.numel() != 1 or sigma.is_complex() or sigma.dtype == torch.bool:
-            raise TypeError(f"{op}(): argument 'sigma' must be a real number or a one-element real tensor, "
+            raise TypeError(f"{op}(): argument '{name}' must be a real number or a one-element real tensor, "
                             f"got a {sigma.dtype} tensor of shape {tuple(sigma.shape)}")
         v = values(sigma)  # under torch.func.vmap: every mapped sigma
         if not bool((torch.isfinite(v) & (v >= 0)).all()):
             bad = v[~(torch.isfinite(v) & (v >= 0))].flatten()[0]
-            raise ValueError(f"{op}(): argument 'sigma' must be finite and >= 0, got {float(bad)!r}")
-        return
-    elif isinstance(sigma, (bool, str, bytes)) or not hasattr(type(sigma), "__float__"):
-        raise TypeError(f"{op}(): argument 'sigma' must be a real number, got {type(sigma).__name__}")
-    else:
-        try:
-            value = float(sigma)
-        except (TypeError, ValueError) as err:
-            raise TypeError(f"{op}(): argument 'sigma' must be a real number, got {type(sigma).__name__}") from err
+            raise ValueError(f"{op}(): argument '{name}' must be finite and >= 0, got {float(bad)!r}")
+        return sigma.reshape(())
+    if isinstance(sigma, (bool, str, bytes)) or not hasattr(type(sigma), "__float__"):
+        raise TypeError(f"{op}(): argument '{name}' must be a real number, got {type(sigma).__name__}")
+    try:
+        value = float(sigma)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"{op}(): argument '{name}' must be a real number, got {type(sigma).__name__}") from err
     if not (math.isfinite(value) and value >= 0):
-        raise ValueError(f"{op}(): argument 'sigma' must be finite and >= 0, got {value!r}")
+        raise ValueError(f"{op}(): argument '{name}' must be finite and >= 0, got {value!r}")
+    return value
 
 
 def _check_F(F: Tensor, cov_F: Tensor, op: str, names=("F", "cov_F")) -> None:

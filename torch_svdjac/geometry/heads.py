@@ -14,9 +14,10 @@ from __future__ import annotations
 
 from typing import Optional, Tuple
 
-import torch  # noqa: F401  (doctests)
+import torch
 from torch import Tensor, nn
 
+from ._checks import check_finite, check_invertible
 from .epipolar import Epipoles, _check_sigma, epipoles_with_covariance, fundamental_with_covariance
 from .pose import RelativePose, essential_from_fundamental_with_covariance, motion_with_covariance
 
@@ -40,8 +41,7 @@ class FundamentalCovarianceHead(nn.Module):
 
     def __init__(self, sigma: float = 1.0):
         super().__init__()
-        _check_sigma(sigma, "FundamentalCovarianceHead")
-        self.sigma = float(sigma)
+        self.sigma = float(_check_sigma(sigma, type(self).__name__))
 
     def forward(self, points1: Tensor, points2: Tensor, weights: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
         return fundamental_with_covariance(points1, points2, sigma=self.sigma, weights=weights)
@@ -59,7 +59,7 @@ class EpipoleCovarianceHead(nn.Module):
 
     def __init__(self, sigma: float = 1.0):
         super().__init__()
-        self.fundamental = FundamentalCovarianceHead(sigma)
+        self.fundamental = FundamentalCovarianceHead(_check_sigma(sigma, type(self).__name__))
 
     def forward(self, points1: Tensor, points2: Tensor, weights: Optional[Tensor] = None) -> Epipoles:
         return epipoles_with_covariance(*self.fundamental(points1, points2, weights))
@@ -72,7 +72,16 @@ class RelativePoseCovarianceHead(nn.Module):
 
     def __init__(self, K1: Tensor, K2: Tensor, sigma: float = 1.0):
         super().__init__()
-        self.fundamental = FundamentalCovarianceHead(sigma)
+        op = type(self).__name__
+        for name, K in (("K1", K1), ("K2", K2)):
+            if not isinstance(K, Tensor) or K.dtype not in (torch.float32, torch.float64):
+                got = K.dtype if isinstance(K, Tensor) else type(K).__name__
+                raise TypeError(f"{op}(): argument '{name}' must be a float32 or float64 tensor, got {got}")
+            if K.dim() not in (2, 3) or K.shape[-2:] != (3, 3):
+                raise ValueError(f"{op}(): argument '{name}' must have shape (3, 3) or (B, 3, 3), got {tuple(K.shape)}")
+            check_finite(K, name, op, K.dim() - 2)
+            check_invertible(K, name, op)
+        self.fundamental = FundamentalCovarianceHead(_check_sigma(sigma, op))
         self.register_buffer("K1", K1.clone())
         self.register_buffer("K2", K2.clone())
 

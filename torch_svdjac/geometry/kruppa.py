@@ -22,6 +22,7 @@ from ..linalg import svd
 from ..uncertainty import _check_int
 from ._checks import check_finite as _check_finite
 from ._checks import check_invertible
+from ._checks import empty as _empty
 from ._checks import check_nonzero as _check_nonzero
 from ._checks import first_bad as _first_bad
 
@@ -99,6 +100,8 @@ def kruppa_residuals(F: Tensor, K: Tensor) -> Tensor:
     # overflowing (F ~ 1e-300, K ~ 1e200).
     K = K / K_scale[..., None, None]
     check_invertible(K, "K", op)
+    if F.shape[0] == 0:  # torch.func.vmap does not map over an empty batch
+        return _empty(F, 0, 3) + _empty(K, 0, 3)
     return torch.func.vmap(_residuals_one)((F / F_scale[:, None, None]).flatten(-2), K.expand(F.shape[0], 3, 3))
 
 

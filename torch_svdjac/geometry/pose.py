@@ -201,6 +201,13 @@ def relative_pose(E: Tensor, points1: Tensor, points2: Tensor, K1: Tensor, K2: T
 
 
 def _check_pose_inputs(E, points1, points2, op):
+    for name, t in (("E", E), ("points1", points1), ("points2", points2)):
+        if not isinstance(t, Tensor) or t.dtype not in (torch.float32, torch.float64):
+            got = t.dtype if isinstance(t, Tensor) else type(t).__name__
+            raise TypeError(f"{op}(): argument '{name}' must be a float32 or float64 tensor, got {got}")
+    for name, t in (("points1", points1), ("points2", points2)):
+        if t.dtype != E.dtype:
+            raise TypeError(f"{op}(): argument '{name}' must have the dtype of 'E' ({E.dtype}), got {t.dtype}")
     if E.dim() != 3 or E.shape[-2:] != (3, 3):
         raise ValueError(f"{op}(): argument 'E' must have shape (B, 3, 3), got {tuple(E.shape)}")
     if points1.dim() != 3 or points1.shape != points2.shape or points1.shape[0] != E.shape[0] or points1.shape[-1] != 2:
@@ -279,7 +286,8 @@ def rotation_vector(R: Tensor, R_ref: Tensor) -> Tensor:
     r"""The rotation vectors ``ω (*, 3)`` with ``R = exp([ω]ₓ) R_ref``: ``log(R R_refᵀ)`` as axis × angle.
 
     The tangent coordinates in which :func:`rotation_vector_covariance` expresses ``Λ_R``, e.g.
-    to compare Monte-Carlo rotations with it. Angles up to π (less a few degrees near it).
+    to compare Monte-Carlo rotations with it. Angles in [0, π]; at π exactly, where ±ω are the
+    same rotation, the sign is the one rounding gives.
 
     Example:
         >>> from torch_svdjac.geometry.scenes import skew
@@ -292,12 +300,25 @@ def rotation_vector(R: Tensor, R_ref: Tensor) -> Tensor:
             f"rotation_vector(): arguments 'R' and 'R_ref' must have shapes (*, 3, 3), got {tuple(R.shape)} and {tuple(R_ref.shape)}"
         )
     D = R @ R_ref.mT
-    cos = ((D.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
-    angle = torch.acos(cos)
-    sin = torch.sin(angle)
-    small = sin < 1e-8  # θ / sin θ -> 1
+    v = _vee(D)  # sin θ · axis
+    sin = v.norm(dim=-1)
+    cos = (D.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    angle = torch.atan2(sin, cos)  # accurate at every angle (acos loses half the digits near 0 and π)
+    # Away from π: ω = θ v / |v| (θ / sin θ -> 1 as θ -> 0).
+    small = sin < 1e-8
     factor = torch.where(small, torch.ones_like(angle), angle / torch.where(small, torch.ones_like(sin), sin))
-    return factor.unsqueeze(-1) * _vee(D)
+    omega = factor.unsqueeze(-1) * v
+    # Near π, v ~ sin θ carries no direction: the axis a comes from the symmetric part,
+    # (D + Dᵀ)/2 = cos θ I + (1 - cos θ) a aᵀ, its column of largest diagonal entry, with the sign of v.
+    # (No data-dependent branch, so that torch.func.vmap maps it; denominators are 1 where unused.)
+    near_pi = (sin < 1e-3) & (cos < 0)
+    eye = torch.eye(3, dtype=D.dtype, device=D.device)
+    aat = ((D + D.mT) / 2 - cos[..., None, None] * eye) / torch.where(near_pi, 1 - cos, 1.0)[..., None, None]
+    i = aat.diagonal(dim1=-2, dim2=-1).argmax(-1, keepdim=True)
+    col = torch.gather(aat, -1, i.unsqueeze(-2).expand(*aat.shape[:-1], 1)).squeeze(-1)
+    axis = col / torch.where(near_pi[..., None], torch.gather(col, -1, i), 1.0).clamp_min(torch.finfo(D.dtype).tiny).sqrt()
+    axis = axis * torch.where((axis * v).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(D.dtype)
+    return torch.where(near_pi.unsqueeze(-1), angle.unsqueeze(-1) * axis, omega)
 
 
 def rotation_vector_covariance(R: Tensor, cov_R: Tensor) -> Tensor:
