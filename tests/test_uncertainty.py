@@ -192,3 +192,26 @@ def test_float32_covariances():
     with pytest.raises(ValueError, match="positive eigenvalues, fewer than rank=5"):
         mahalanobis(x.float(), torch.zeros(5), C32, rank=5)
     assert positive < 5
+
+
+def test_mahalanobis_and_coverage_check_their_values():
+    """NaN/inf or indefinite covariances gave NaN or 0 distances silently (coverage named them
+    all 'zero'), and integer samples came back truncated (0.5 -> 0)."""
+    x, m = torch.tensor([[1.0, 0.0]]), torch.zeros(2)
+    for cov in (torch.full((2, 2), float("nan")), torch.diag(torch.tensor([1.0, float("inf")]))):
+        for fn in (mahalanobis, coverage):
+            with pytest.raises(ValueError, match="argument 'cov' has non-finite values"):
+                fn(x, m, cov)
+    with pytest.raises(ValueError, match="argument 'x' has non-finite values"):
+        mahalanobis(torch.tensor([[float("nan"), 0.0]]), m, torch.eye(2))
+    with pytest.raises(ValueError, match="argument 'mean' has non-finite values"):
+        coverage(x, torch.tensor([0.0, float("inf")]), torch.eye(2))
+    for fn in (mahalanobis, coverage):
+        with pytest.raises(ValueError, match="argument 'cov' is not positive semi-definite"):
+            fn(x, m, -torch.eye(2))
+        with pytest.raises(ValueError, match="argument 'cov' is zero"):
+            fn(x, m, torch.zeros(2, 2))
+    with pytest.raises(TypeError, match="argument 'x' must be a floating-point tensor, got torch.int64"):
+        mahalanobis(torch.tensor([[1, 0]]), m, 4 * torch.eye(2))
+    # rounding-level negative eigenvalues of a singular covariance are a gauge, not an error
+    torch.testing.assert_close(mahalanobis(x, m, torch.diag(torch.tensor([4.0, -1e-20]))), torch.tensor([0.5]))

@@ -49,15 +49,21 @@ def _check_tensor(value, name: str, op: str) -> None:
 
 
 def _check_points(x, x_name: str, mean, cov, op: str, batched: bool = False) -> None:
-    """Tensors ``x (*, D)`` (``(n, D)`` if ``batched``), ``mean (D,)`` and ``cov (D, D)``."""
+    """Floating-point tensors ``x (*, D)`` (``(n, D)`` if ``batched``), ``mean (D,)`` and
+    ``cov (D, D)``, finite."""
     for name, t in ((x_name, x), ("mean", mean), ("cov", cov)):
         _check_tensor(t, name, op)
+        if not t.is_floating_point():
+            raise TypeError(f"{op}(): argument '{name}' must be a floating-point tensor, got {t.dtype}")
     D = mean.shape[-1] if mean.dim() == 1 else -1
     if D < 0 or cov.shape != (D, D) or (x.dim() != 2 if batched else x.dim() < 1) or x.shape[-1] != D:
         raise ValueError(
             f"{op}(): shapes of '{x_name}' {tuple(x.shape)}, 'mean' {tuple(mean.shape)} and 'cov' "
             f"{tuple(cov.shape)} do not match (expected {'(n, D)' if batched else '(*, D)'}, (D,), (D, D))"
         )
+    for name, t in ((x_name, x), ("mean", mean), ("cov", cov)):
+        if not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{op}(): argument '{name}' has non-finite values")
 
 
 def _numerical_rank(evals: Tensor, dtype: torch.dtype) -> int:
@@ -197,8 +203,16 @@ def chi2_radius(p: float, dof: int) -> float:
 def mahalanobis(x: Tensor, mean: Tensor, cov: Tensor, *, rank: Optional[int] = None) -> Tensor:
     r"""Mahalanobis distances ``sqrt((x - m)ᵀ Λ⁺ (x - m))`` of samples ``x (*, D)`` from ``mean (D,)``.
 
-    ``Λ⁺`` is the pseudo-inverse truncated to ``rank`` (default: the numerical rank), because
-    covariances with gauges (a fundamental matrix's has rank 7 of 9) are singular.
+    ``Λ⁺`` is the pseudo-inverse truncated to ``rank`` (default: the numerical rank, the
+    eigenvalues above D · eps(cov.dtype) · λ_max), because covariances with gauges (a
+    fundamental matrix's has rank 7 of 9) are singular. A float32 covariance whose genuine
+    eigenvalues spread below float32's resolution of the largest (``cov_F`` of pixel
+    coordinates: 1e-9 λ_max) gets a lower default rank: pass ``rank`` (or use float64).
+
+    Raises:
+        TypeError: a non-tensor or non-floating-point argument.
+        ValueError: mismatched shapes, non-finite values, a zero or indefinite ``cov``, or a
+            ``rank`` outside [1, D] or above the number of positive eigenvalues.
 
     Example:
         >>> import torch
@@ -214,6 +228,14 @@ def _mahalanobis(x: Tensor, mean: Tensor, cov: Tensor, rank: Optional[int], op: 
     # in float64 whatever the dtype: float32 covariances with gauges (cov_F) have eigenvalues
     # far below float32's resolution of the largest one
     evals, evecs = torch.linalg.eigh(cov.to(torch.float64))  # ascending
+    scale = float(evals.abs().max())
+    if not scale > 0:
+        raise ValueError(f"{op}(): argument 'cov' is zero: no ellipse")
+    if float(evals[0]) < -evals.shape[-1] * torch.finfo(cov.dtype).eps * scale:
+        raise ValueError(
+            f"{op}(): argument 'cov' is not positive semi-definite (eigenvalues from {float(evals[0]):.3g} to "
+            f"{float(evals[-1]):.3g})"
+        )
     if rank is None:
         rank = _numerical_rank(evals, cov.dtype)
     else:
@@ -245,6 +267,4 @@ def coverage(samples: Tensor, mean: Tensor, cov: Tensor, p: float = 0.75, *, ran
     """
     _check_points(samples, "samples", mean, cov, "coverage", batched=True)
     d, rank = _mahalanobis(samples, mean, cov, rank, "coverage")
-    if rank == 0:
-        raise ValueError("coverage(): argument 'cov' is zero: no ellipse")
     return float((d <= chi2_radius(p, rank)).double().mean())

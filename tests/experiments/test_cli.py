@@ -60,6 +60,22 @@ def test_bad_arguments(capsys):
             main(argv + ["--no-progress"])
 
 
+@pytest.mark.parametrize("argv, message", [
+    (["--trials", "100000000000"], "--trials must be between 10 and 100000, got 100000000000"),
+    (["--seed", "99999999999999999999"], "--seed must be between 0 and 2**63 - 1"),
+    (["--seed", "-1"], "--seed must be between 0 and 2**63 - 1, got -1"),
+    (["--out", "/proc/no/such/folder"], "argument --out: cannot create '/proc/no/such/folder'"),
+])
+def test_out_of_range_arguments(no_runs, capsys, tmp_path, argv, message):
+    """A huge --trials tried to allocate 80 TB, a huge --seed overflowed in torch, an --out that
+    cannot be created failed after the run with a traceback."""
+    argv = argv + (["--out", str(tmp_path)] if "--out" not in argv else [])
+    with pytest.raises(SystemExit) as exit_info:
+        main(["epipoles", "--no-progress"] + argv)
+    assert exit_info.value.code == 2 and no_runs == []
+    assert message in capsys.readouterr().err
+
+
 @pytest.fixture
 def no_runs(monkeypatch):
     """Every experiment's run() replaced by a recorder: arguments must be rejected before any work."""

@@ -214,3 +214,19 @@ def test_kruppa_residuals_of_an_empty_batch():
     assert r.shape == (0, 3)
     r.sum().backward()
     assert F.grad.shape == (0, 3, 3)
+
+
+def test_self_calibrate_refuses_fs_that_do_not_determine_k():
+    """Pure translations (residuals ~1e-16 for every K) and a repeated F returned the start as
+    the answer; the message of the non-finite check named them but they never raised."""
+    K = torch.tensor([[900.0, 0, 310], [0, 860, 250], [0, 0, 1]], dtype=torch.float64)
+    eye = torch.eye(3, dtype=torch.float64)
+    translations = torch.stack([make_scene(n_points=10, K=K, R=eye, t=torch.tensor(t, dtype=torch.float64)).F
+                                for t in ([1.0, 0.2, 0.3], [0.1, 1.0, 0.2])])
+    s = make_scene(n_points=10)
+    good = torch.stack([x.F for x in scenes(0)])
+    repeated = torch.stack([s.F, s.F])
+    for batch, i in ((torch.stack([translations, good[:2]]), 0), (torch.stack([good[:2], repeated]), 1)):
+        with pytest.raises(ValueError, match=rf"problem {i} do not determine the intrinsics"):
+            self_calibrate(batch, image_size=(640, 480))
+    self_calibrate(good[None, :2], image_size=(640, 480))  # two independent motions suffice

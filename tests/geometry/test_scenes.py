@@ -102,3 +102,17 @@ def test_make_scene_valid_pose_arguments():
 def test_add_noise_rejects_bad_sigma(sigma):
     with pytest.raises(ValueError, match="argument 'sigma' must be finite and >= 0"):
         add_noise(torch.zeros(5, 2, dtype=D), sigma, generator=torch.Generator().manual_seed(0))
+
+
+@pytest.mark.parametrize("kwargs, error, message", [
+    (dict(sigma="a"), TypeError, "argument 'sigma' must be a number, got str"),
+    (dict(n_samples=-1), ValueError, "argument 'n_samples' must be >= 0, got -1"),
+    (dict(n_samples=2.5), TypeError, "argument 'n_samples' must be an int or None, got float"),
+    (dict(generator=3), TypeError, "argument 'generator' must be a torch.Generator or None, got int"),
+    (dict(points=torch.zeros(5, 2, dtype=torch.int64)), TypeError, "argument 'points' must be a floating-point tensor, got torch.int64"),
+])
+def test_add_noise_rejects_bad_arguments(kwargs, error, message):
+    """These raised torch's own errors (randn overloads, 'normal_kernel_cpu' for Long, negative dimension)."""
+    args = {"points": torch.zeros(5, 2, dtype=D), "sigma": 1.0, **kwargs}
+    with pytest.raises(error, match=message):
+        add_noise(args.pop("points"), args.pop("sigma"), **args)

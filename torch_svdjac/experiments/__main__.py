@@ -24,6 +24,9 @@ EXPERIMENTS = {"epipoles": epipoles, "motion": motion, "selfcalib": selfcalib, "
 # covariances (σ² times a small matrix) underflow to zero. σ = 0 is selfcalib's noise-free check;
 # epipoles and motion compare covariances, which are zero there (realpair ignores --sigmas).
 SIGMA_RANGE = (1e-6, 100.0)
+# --trials: the Monte-Carlo statistics need some; 10^5 trials of epipoles already hold ~1.5 GB of
+# Jacobians (the paper uses 1000).
+MIN_TRIALS, MAX_TRIALS = 10, 100_000
 NEED_NOISE = ("epipoles", "motion")
 
 
@@ -58,7 +61,9 @@ def _progress(enabled: bool):
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="svdjac-experiments", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="svdjac-experiments",
+        description="Reproduce the paper's experiments: CSV files, PNG figures and report.md in --out.")
     parser.add_argument("experiment", nargs="?", default="all", choices=[*EXPERIMENTS, "all"])
     parser.add_argument("--quick", action="store_true", help="reduced settings (minutes)")
     parser.add_argument("--trials", type=int, help="Monte-Carlo trials per noise level")
@@ -73,14 +78,20 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
-    if args.trials is not None and args.trials < 10:
-        parser.error("--trials must be at least 10")
+    if args.trials is not None and not MIN_TRIALS <= args.trials <= MAX_TRIALS:
+        parser.error(f"--trials must be between {MIN_TRIALS} and {MAX_TRIALS}, got {args.trials}")
+    if not 0 <= args.seed < 2**63:
+        parser.error(f"--seed must be between 0 and 2**63 - 1, got {args.seed}")
     sigmas = args.sigmas
     names = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]
     if sigmas is not None and 0 in sigmas:
         noisy = [name for name in names if name in NEED_NOISE]
         if noisy:
             parser.error(f"argument --sigmas: 0 is no noise level for {' and '.join(noisy)}: the covariances compared are zero there")
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        parser.error(f"argument --out: cannot create {str(args.out)!r}: {e.strerror or e}")
     progress = _progress(not args.no_progress)
     start = time.perf_counter()
     sections, timings = [], []
@@ -104,7 +115,6 @@ def main(argv=None) -> int:
         f"{time.perf_counter() - start:.0f} s ({', '.join(timings)}).",
         "",
     ]
-    args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "report.md").write_text("\n".join(header + sections))
     print(f"wrote {args.out / 'report.md'}")
     return 0

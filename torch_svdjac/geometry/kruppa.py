@@ -68,8 +68,9 @@ def kruppa_residuals(F: Tensor, K: Tensor) -> Tensor:
     K and a noise-free F; invariant to the scales of F and K.
 
     The ratios are 0/0 where u1ᵀωu2 = v1ᵀωv2 = 0: for ω = c·I, i.e. K a multiple of the
-    identity with an essential F (normalised coordinates), and for F with r = s, where the SVD's
-    split of the pair is arbitrary. The residuals are meaningless there; use pixel coordinates.
+    identity, whatever F (the singular vectors are orthogonal), and for F with r = s, where the
+    SVD's split of the pair is arbitrary. The residuals are meaningless there (inf, NaN or
+    rounding); evaluate them at a K of pixel coordinates (f ≠ 1 or a principal point off 0).
 
     Raises:
         TypeError: ``F`` or ``K`` is not a floating-point tensor, or their dtypes differ.
@@ -205,8 +206,19 @@ def self_calibrate(
                 if bool(bad.any()):
                     raise ValueError(
                         f"{op}(): the Kruppa residuals of problem {_first_bad(bad)} are not finite at the starting "
-                        "intrinsics: degenerate 'Fs' (e.g. a pure translation, equal singular values) or 'init'"
+                        "intrinsics: degenerate 'Fs' (e.g. equal singular values) or 'init'"
                     )
+                # Fs that leave K undetermined (pure translations, whose residuals vanish for
+                # every K; repeated Fs): the residuals' Jacobian has rank < 4 to rounding. (In
+                # float64, from float64 Fs; well-posed problems here have s_4 >= 1e-9.)
+                if Fs.dtype == torch.float64:
+                    flat = ~(torch.linalg.svdvals(batched_J(theta, Fflat))[:, -1] > 1e3 * torch.finfo(Fs.dtype).eps)
+                    if bool(flat.any()):
+                        raise ValueError(
+                            f"{op}(): the fundamental matrices of problem {_first_bad(flat)} do not determine the "
+                            "intrinsics (the residuals' Jacobian has rank below 4): pure translations, repeated "
+                            "or too few independent motions"
+                        )
                 first = False
             H, g = J.mT @ J, J.mT @ r.unsqueeze(-1)
             cost = (r * r).sum(-1)

@@ -237,9 +237,22 @@ def add_noise(points: Tensor, sigma: float, *, n_samples: Optional[int] = None,
         >>> add_noise(torch.zeros(5, 2, dtype=torch.float64), 1.0, n_samples=3).shape
         torch.Size([3, 5, 2])
     """
+    op = "add_noise"
+    if not isinstance(points, Tensor) or not points.is_floating_point():
+        got = points.dtype if isinstance(points, Tensor) else type(points).__name__
+        raise TypeError(f"{op}(): argument 'points' must be a floating-point tensor, got {got}")
+    if not _is_real(sigma):
+        raise TypeError(f"{op}(): argument 'sigma' must be a number, got {type(sigma).__name__}")
     if not 0 <= sigma < math.inf:
-        raise ValueError(f"add_noise(): argument 'sigma' must be finite and >= 0, got {sigma!r}")
-    shape = points.shape if n_samples is None else (n_samples, *points.shape)
+        raise ValueError(f"{op}(): argument 'sigma' must be finite and >= 0, got {sigma!r}")
+    if n_samples is not None:
+        if isinstance(n_samples, bool) or not isinstance(n_samples, numbers.Integral):
+            raise TypeError(f"{op}(): argument 'n_samples' must be an int or None, got {type(n_samples).__name__}")
+        if n_samples < 0:
+            raise ValueError(f"{op}(): argument 'n_samples' must be >= 0, got {n_samples}")
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise TypeError(f"{op}(): argument 'generator' must be a torch.Generator or None, got {type(generator).__name__}")
+    shape = points.shape if n_samples is None else (int(n_samples), *points.shape)
     return points + sigma * torch.randn(shape, generator=generator, dtype=points.dtype)
 
 
