@@ -1,5 +1,6 @@
 #include "common.h"
 
+#include <cmath>
 #include <sstream>
 
 namespace svdjac {
@@ -7,13 +8,18 @@ namespace svdjac {
 void check_matrix(const at::Tensor& t, const char* op, const char* name) {
   TORCH_CHECK(t.device().is_cpu(), op, "(): argument '", name,
               "' must be a CPU tensor, got device ", t.device());
-  TORCH_CHECK(!t.is_complex(), op, "(): argument '", name,
-              "' is complex; complex inputs are not supported yet");
+  TORCH_CHECK_NOT_IMPLEMENTED(!t.is_complex(), op, "(): argument '", name,
+                              "' is complex; complex inputs are not supported yet");
   TORCH_CHECK_TYPE(t.scalar_type() == at::kFloat || t.scalar_type() == at::kDouble,
                    op, "(): argument '", name, "' must be float32 or float64, got ",
                    t.scalar_type());
   TORCH_CHECK_VALUE(t.dim() >= 2, op, "(): argument '", name,
                     "' must have at least 2 dimensions (..., M, N), got ", t.dim());
+}
+
+void check_tol(std::optional<double> tol, const char* op) {
+  TORCH_CHECK_VALUE(!tol || (std::isfinite(*tol) && *tol >= 0), op,
+                    "(): argument 'tol' must be None or a finite number >= 0, got ", tol ? *tol : 0.0);
 }
 
 void check_like(const at::Tensor& t, const at::Tensor& ref, const char* op,

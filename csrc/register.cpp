@@ -3,6 +3,7 @@
 #include <Python.h>
 #include <torch/library.h>
 
+#include "common.h"
 #include "ops.h"
 #include "small.h"
 
@@ -36,7 +37,8 @@ TORCH_LIBRARY(svdjac, m) {
 
 TORCH_LIBRARY_IMPL(svdjac, CPU, m) {
   m.impl("svd", &svdjac::svd);
-  m.impl("svd_differentiable", [](const at::Tensor& A, bool full_matrices, std::optional<double>) {
+  m.impl("svd_differentiable", [](const at::Tensor& A, bool full_matrices, std::optional<double> tol) {
+    svdjac::check_tol(tol, "svd_differentiable");  // its backward takes it
     return svdjac::svd(A, full_matrices);
   });
   m.impl("svd_backward", &svdjac::svd_backward);

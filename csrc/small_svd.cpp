@@ -168,11 +168,37 @@ void finish(const Lanes<T>& x, int w, int M, int N, bool full, T* U, T* S, T* Vh
   int have = 0;
   for (; have < K; ++have) {
     const int k = order[have];
-    // A column at or below eps * s_max is rounding noise: complete it instead (its
-    // contribution s_k u_k v_k^T is below the reconstruction error anyway).
     if (!(sigma[k] > eps * smax)) break;
     const T inv = T(1) / sigma[k];
     for (int i = 0; i < M; ++i) u[have][i] = x.g[k][i][w] * inv;
+  }
+  // A column at or below eps * s_max still carries u_k's direction when A is graded (Jacobi
+  // keeps such singular values accurate, e.g. A = B diag(1, 1e-3, 1e-19)); it is taken,
+  // orthogonalised against the columns before it, if that keeps at least half its norm.
+  // Otherwise (rounding noise, or s_k = 0) the rest is completed: the contribution s_k u_k v_k^T
+  // is below the reconstruction error, and the default tolerance counts s_k as zero (D8).
+  // (Completing every such column had given u_k of the wrong sign or direction, so
+  // dS_k/dA = u_k v_k^T was wrong where degenerate_tol is set below eps * s_max.)
+  for (; have < K; ++have) {
+    const int k = order[have];
+    if (!(sigma[k] > T(0))) break;
+    T* c = u[have];
+    const T inv = T(1) / sigma[k];
+    for (int i = 0; i < M; ++i) c[i] = x.g[k][i][w] * inv;
+    T n2 = T(0);
+    for (int pass = 0; pass < 2; ++pass) {
+      for (int j = 0; j < have; ++j) {
+        T d = T(0);
+        for (int i = 0; i < M; ++i) d += u[j][i] * c[i];
+        for (int i = 0; i < M; ++i) c[i] -= d * u[j][i];
+      }
+      n2 = T(0);
+      for (int i = 0; i < M; ++i) n2 += c[i] * c[i];
+      if (!(n2 > T(0.25))) break;
+      const T r = T(1) / std::sqrt(n2);
+      for (int i = 0; i < M; ++i) c[i] *= r;
+    }
+    if (!(n2 > T(0.25))) break;
   }
   complete(u, have, ku, M);
 

@@ -14,6 +14,7 @@ Tensor svd_backward(const std::optional<Tensor>& gU, const std::optional<Tensor>
                     const Tensor& Vh, bool full_matrices, std::optional<double> tol) {
   int64_t M, N, K;
   std::tie(M, N, K) = check_factors(U, S, Vh, full_matrices, "svd_backward");
+  check_tol(tol, "svd_backward");
   if (gU) check_like(*gU, U, "svd_backward", "gU", U.sizes());
   if (gS) check_like(*gS, U, "svd_backward", "gS", S.sizes());
   if (gVh) check_like(*gVh, U, "svd_backward", "gVh", Vh.sizes());

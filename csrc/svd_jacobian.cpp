@@ -557,6 +557,7 @@ std::tuple<Tensor, Tensor, Tensor> svd_jacobian(const Tensor& U_in, const Tensor
                                                 const Tensor& Vh_in, std::optional<double> tol) {
   int64_t M, N, K;
   std::tie(M, N, K) = check_factors(U_in, S_in, Vh_in, false, "svd_jacobian");
+  check_tol(tol, "svd_jacobian");
   const Tensor U = flatten_batch(U_in.detach(), 2).contiguous();
   const Tensor S = flatten_batch(S_in.detach(), 1).contiguous();
   const Tensor Vh = flatten_batch(Vh_in.detach(), 2).contiguous();
@@ -568,6 +569,7 @@ std::tuple<Tensor, Tensor, Tensor> svd_jacobian(const Tensor& U_in, const Tensor
 std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> svd_with_jacobian(const Tensor& A_in,
                                                                             std::optional<double> tol) {
   check_matrix(A_in, "svd_jacobian", "A");  // errors name the public function
+  check_tol(tol, "svd_jacobian");
   const Tensor A = A_in.detach();
   const int64_t M = A.size(-2), N = A.size(-1), K = std::min(M, N);
   const int64_t b = c10::multiply_integers(A.sizes().begin(), A.sizes().end() - 2);

@@ -14,6 +14,7 @@ std::tuple<Tensor, Tensor, Tensor> svd_jvp(const Tensor& dA, const Tensor& U, co
                                            std::optional<double> tol) {
   int64_t M, N, K;
   std::tie(M, N, K) = check_factors(U, S, Vh, full_matrices, "svd_jvp");
+  check_tol(tol, "svd_jvp");
   const std::vector<int64_t> shape = batch_shape(U, 2, {M, N});
   check_like(dA, U, "svd_jvp", "dA", shape);
 

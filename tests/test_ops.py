@@ -110,6 +110,44 @@ def test_bit_identical_across_thread_counts(gen, dtype):
             assert torch.equal(a, b)
 
 
+def test_lapack_batches_bit_identical_across_thread_counts(gen):
+    """Above 8x8 (LAPACK and BLAS), each matrix of a batch runs on one MKL thread, whatever
+    torch's thread count: 150 x 90 factors differed by 1e-5 (float32) between 1 and 2 threads."""
+    for dtype in (torch.float32, torch.float64):
+        A = torch.randn(3, 150, 90, generator=gen, dtype=torch.float64).to(dtype)
+        results = []
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            U, S, Vh = ops.svd(A, False)
+            g = cotangents(torch.Generator().manual_seed(1), U, S, Vh)
+            results.append([U, S, Vh, ops.svd_backward(*g, U, S, Vh, False, None)])
+        for a, b in zip(*results):
+            assert torch.equal(a, b)
+
+
+def test_no_livelock_with_lapack_inside_the_batch_loop():
+    """After an explicit torch.set_num_threads(2), MKL's threaded dgesdd inside the batch loop's
+    parallel region spun forever (a batch of two 130 x 70 matrices; svd_jacobian of one, whose
+    SVD runs inside its own parallel region). A subprocess, so that a regression fails instead
+    of hanging the suite."""
+    import subprocess
+    import sys
+
+    code = (
+        "import torch, torch_svdjac as sj\n"
+        "torch.set_num_threads(2)\n"
+        "A = torch.randn(2, 130, 70, dtype=torch.float64)\n"
+        "U, S, Vh = sj.svd(A)\n"
+        "assert torch.allclose(U @ torch.diag_embed(S) @ Vh, A)\n"
+        "J = sj.svd_jacobian(A[0])\n"
+        "B = A.clone().requires_grad_()\n"
+        "sj.svd(B).U.sum().backward()\n"
+        "print('done', bool(torch.isfinite(B.grad).all()), J.dU.shape[0])\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and "done True 130" in out.stdout, out.stderr[-2000:]
+
+
 def test_independent_of_batch_position(gen):
     A = torch.randn(300, 4, 4, generator=gen, dtype=torch.float64)
     U, S, Vh = ops.svd(A, False)
@@ -123,6 +161,30 @@ def test_independent_of_batch_position(gen):
 
 class TestOperatorChecks:
     """Called directly, the operators validate their arguments instead of crashing."""
+
+    @pytest.mark.parametrize("tol", [-1.0, float("nan"), float("inf")])
+    def test_tolerance(self, tol):
+        """A negative tolerance gave NaN gradients, NaN counted every pair as degenerate (the
+        U part of the gradient came out 0): only the Python wrappers checked it."""
+        A = torch.diag(torch.tensor([2.0, 2.0, 1.0], dtype=torch.float64))
+        U, S, Vh = ops.svd(A, False)
+        calls = {
+            "svd_backward": lambda: ops.svd_backward(None, S, None, U, S, Vh, False, tol),
+            "svd_jvp": lambda: ops.svd_jvp(A, U, S, Vh, False, tol),
+            "svd_jacobian": lambda: ops.svd_jacobian(U, S, Vh, tol),
+            "svd_differentiable": lambda: ops.svd_differentiable(A, False, tol),
+        }
+        for name, call in calls.items():
+            with pytest.raises(ValueError, match=rf"{name}\(\): argument 'tol' must be None or a finite number >= 0"):
+                call()
+        with pytest.raises(ValueError, match=r"svd_jacobian\(\): argument 'tol'"):
+            ops.svd_with_jacobian(A, tol)
+        with pytest.raises(ValueError, match=r"svd_backward\(\): argument 'tol'"):
+            torch_svdjac.SVDFunction.apply(A.clone().requires_grad_(), False, tol)[0].sum().backward()
+
+    def test_complex_is_not_implemented(self):
+        with pytest.raises(NotImplementedError, match="complex inputs are not supported"):
+            ops.svd(torch.ones(3, 3, dtype=torch.complex128), False)
 
     def test_svd(self):
         with pytest.raises(TypeError, match="argument 'A' must be float32 or float64"):

@@ -124,3 +124,23 @@ def test_path_switch_changes_kernels(gen):
     torch_svdjac.set_path(before)
     assert "svdjac::svd_jacobi" in names["auto"] and "svdjac::svd_lapack" not in names["auto"]
     assert "svdjac::svd_lapack" in names["lapack"] and "svdjac::svd_jacobi" not in names["lapack"]
+
+
+@pytest.mark.parametrize("shape", [(3, 3), (5, 3), (3, 5)])
+def test_tiny_singular_value_of_a_graded_matrix_keeps_its_vector(shape):
+    """s_3 = 1e-19 s_1 of A = B diag(1, 1e-3, 1e-19) is accurate in the fused kernel, and so must
+    be u_3: the kernel completed every column at or below eps * s_max, which gave u_3 of the
+    wrong sign (3x3) or direction (5x3), so with degenerate_tol=0 dS_3/dA = u_3 v_3^T came out
+    wrong (against 60-digit mpmath)."""
+    gen = torch.Generator().manual_seed(0)
+    M, N = shape
+    K = min(M, N)
+    scales = torch.tensor([1.0, 1e-3, 1e-19], dtype=torch.float64)
+    B = torch.randn(M, N, generator=gen, dtype=torch.float64)
+    A = (B * scales) if N == K else (scales[:, None] * B)  # graded columns (tall) or rows (wide)
+    Ag = A.clone().requires_grad_()
+    (g,) = torch.autograd.grad(torch_svdjac.svd(Ag, degenerate_tol=0.0).S[K - 1], Ag)
+    with mpmath.workdps(60):
+        U, S, V = mpmath.svd_r(mpmath.matrix(A.tolist()))
+        exact = torch.tensor([[float(U[i, K - 1] * V[K - 1, j]) for j in range(N)] for i in range(M)], dtype=torch.float64)
+    torch.testing.assert_close(g, exact, atol=1e-10, rtol=0)
