@@ -215,3 +215,29 @@ def test_mahalanobis_and_coverage_check_their_values():
         mahalanobis(torch.tensor([[1, 0]]), m, 4 * torch.eye(2))
     # rounding-level negative eigenvalues of a singular covariance are a gauge, not an error
     torch.testing.assert_close(mahalanobis(x, m, torch.diag(torch.tensor([4.0, -1e-20]))), torch.tensor([0.5]))
+
+
+def test_mahalanobis_takes_rounding_level_negative_eigenvalues():
+    """Singular covariances carry negative eigenvalues at rounding level: cov_R of the pose (9x9,
+    rank 3) at 10-40 eps λ_max, a float32 covariance cast to float64 at ~1e-7 λ_max. A check at
+    9 eps λ_max refused 10 of 120 poses; only clearly indefinite covariances are refused."""
+    from torch_svdjac.geometry import add_noise, essential_from_fundamental_with_covariance
+    from torch_svdjac.geometry import fundamental_with_covariance, make_scene, motion_with_covariance
+
+    refused = 0
+    for seed in range(12):
+        s = make_scene(n_points=30, generator=torch.Generator().manual_seed(seed))
+        p1 = add_noise(s.points1, 0.5, generator=torch.Generator().manual_seed(seed))[None]
+        F, cov_F = fundamental_with_covariance(p1, s.points2[None], sigma=0.5)
+        E, cov_E = essential_from_fundamental_with_covariance(F, cov_F, s.K1, s.K2)
+        pose = motion_with_covariance(E, cov_E, p1, s.points2[None], s.K1, s.K2)
+        for cov, r in ((pose.cov_R[0], 3), (cov_F[0].float().double(), 7)):
+            d = mahalanobis(pose.R[0].flatten()[None] if r == 3 else F[0].flatten()[None],
+                            (pose.R if r == 3 else F)[0].flatten(), cov, rank=r)
+            refused += int(not bool(torch.isfinite(d).all()))
+    assert refused == 0
+    evals = torch.linalg.eigvalsh(torch.tensor([[1.0, 2.0], [2.0, 1.0]], dtype=torch.float64))
+    assert float(evals[0]) < 0  # eigenvalues 3 and -1: indefinite
+    with pytest.raises(ValueError, match="not positive semi-definite"):
+        mahalanobis(torch.zeros(1, 2, dtype=torch.float64), torch.zeros(2, dtype=torch.float64),
+                    torch.tensor([[1.0, 2.0], [2.0, 1.0]], dtype=torch.float64))

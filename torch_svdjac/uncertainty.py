@@ -211,7 +211,8 @@ def mahalanobis(x: Tensor, mean: Tensor, cov: Tensor, *, rank: Optional[int] = N
 
     Raises:
         TypeError: a non-tensor or non-floating-point argument.
-        ValueError: mismatched shapes, non-finite values, a zero or indefinite ``cov``, or a
+        ValueError: mismatched shapes, non-finite values, a zero ``cov`` or an indefinite one
+            (an eigenvalue below -1e-4 λ_max), or a
             ``rank`` outside [1, D] or above the number of positive eigenvalues.
 
     Example:
@@ -231,7 +232,9 @@ def _mahalanobis(x: Tensor, mean: Tensor, cov: Tensor, rank: Optional[int], op: 
     scale = float(evals.abs().max())
     if not scale > 0:
         raise ValueError(f"{op}(): argument 'cov' is zero: no ellipse")
-    if float(evals[0]) < -evals.shape[-1] * torch.finfo(cov.dtype).eps * scale:
+    # Rounding leaves negative eigenvalues in singular covariances (cov_R: 10-40 eps λ_max; a
+    # float32 covariance cast to float64: ~1e-7 λ_max); only clearly indefinite ones are refused.
+    if float(evals[0]) < -1e-4 * scale:
         raise ValueError(
             f"{op}(): argument 'cov' is not positive semi-definite (eigenvalues from {float(evals[0]):.3g} to "
             f"{float(evals[-1]):.3g})"

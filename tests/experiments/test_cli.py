@@ -62,8 +62,9 @@ def test_bad_arguments(capsys):
 
 @pytest.mark.parametrize("argv, message", [
     (["--trials", "100000000000"], "--trials must be between 10 and 100000, got 100000000000"),
-    (["--seed", "99999999999999999999"], "--seed must be between 0 and 2**63 - 1"),
-    (["--seed", "-1"], "--seed must be between 0 and 2**63 - 1, got -1"),
+    (["--seed", "99999999999999999999"], "--seed must be between 0 and 2**31 - 1"),
+    (["--seed", "2147483648"], "--seed must be between 0 and 2**31 - 1"),
+    (["--seed", "-1"], "--seed must be between 0 and 2**31 - 1, got -1"),
     (["--out", "/proc/no/such/folder"], "argument --out: cannot create '/proc/no/such/folder'"),
 ])
 def test_out_of_range_arguments(no_runs, capsys, tmp_path, argv, message):

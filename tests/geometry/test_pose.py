@@ -245,6 +245,21 @@ def test_rotation_vector_near_pi(gap):
     torch.testing.assert_close(half_turn.abs(), torch.tensor([torch.pi, 0.0, 0.0], dtype=torch.float64))
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_rotation_vector_accurate_at_every_angle(dtype):
+    """Between π/2 and π the axis comes from the symmetric part: v / |v| amplified rounding by
+    1 / sin θ (float32: 2.6e-5 rad at π - 1.1e-3 with a switch at sin θ = 1e-3)."""
+    from torch_svdjac.geometry.scenes import skew
+
+    axis = torch.tensor([1.0, 2.0, 2.0], dtype=torch.float64) / 3
+    worst = 0.0
+    for angle in (0.0, 1e-6, 0.5, 1.5, torch.pi / 2 + 1e-3, 2.5, torch.pi - 1.1e-3, torch.pi - 1e-6):
+        R = torch.linalg.matrix_exp(skew(angle * axis))
+        w = rotation_vector(R.to(dtype), torch.eye(3, dtype=dtype)).double()
+        worst = max(worst, float((w - angle * axis).norm()))
+    assert worst < (1e-6 if dtype == torch.float32 else 1e-14), worst
+
+
 def test_rotation_vector_gradients_finite_under_anomaly_mode():
     """At R = R_ref (e.g. a noise-free pose against the truth) acos's backward gave NaN, which the
     clamp hid unless anomaly detection was on; ∂ω/∂R there is the vee map."""

@@ -116,3 +116,18 @@ def test_add_noise_rejects_bad_arguments(kwargs, error, message):
     args = {"points": torch.zeros(5, 2, dtype=D), "sigma": 1.0, **kwargs}
     with pytest.raises(error, match=message):
         add_noise(args.pop("points"), args.pop("sigma"), **args)
+
+
+def test_tensor_and_numpy_arguments():
+    """Epipoles as a (2, 2) tensor or array, or pairs of them, and a tensor sigma in add_noise
+    (the checks added for lists of numbers had refused them; the code before took them)."""
+    import numpy as np
+
+    E = ((526.0, 402.0), (458.123, 384.11))
+    ref = make_scene(n_points=10, epipoles=E).F
+    for e in (torch.tensor(E, dtype=D), np.array(E), (torch.tensor(E[0], dtype=D), np.array(E[1]))):
+        assert torch.equal(make_scene(n_points=10, epipoles=e).F, ref)
+    s = make_scene(n_points=10, image_size=(np.int64(640), torch.tensor(480)))
+    assert s.image_size == (640, 480) and all(type(v) is int for v in s.image_size)
+    noisy = add_noise(torch.zeros(3, 2, dtype=D), torch.tensor(0.5), generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(noisy, add_noise(torch.zeros(3, 2, dtype=D), 0.5, generator=torch.Generator().manual_seed(0)))

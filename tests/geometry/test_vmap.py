@@ -145,3 +145,36 @@ def test_checks_still_raise_under_vmap():
         vmap(lambda e, c, a, b: motion_with_covariance(e, c, a, b, K, K))(low, cov_E, p1, p2)
     with pytest.raises(ValueError, match=r"argument 'cov_E' has non-finite values at batch index \(1, 0\)"):
         vmap(lambda e, c, a, b: motion_with_covariance(e, c, a, b, K, K))(E, _bad(cov_E), p1, p2)
+
+
+def test_vmap_over_some_of_the_arguments():
+    """in_dims with None and nested vmaps that map different arguments: the checks see every
+    mapped combination (before, weights mapped alone raised expand's size error, and nested
+    vmaps over points1 and points2 checked only the diagonal pairs)."""
+    p1, p2, _ = problems()
+    w = torch.rand(S, B, N, generator=torch.Generator().manual_seed(1), dtype=torch.float64) + 0.5
+    F = vmap(fundamental_8point, in_dims=(None, None, 0))(p1[0], p2[0], w)
+    for i in range(S):
+        torch.testing.assert_close(F[i], fundamental_8point(p1[0], p2[0], w[i]), atol=1e-12, rtol=0)
+    F = vmap(lambda b, ww: fundamental_with_covariance(p1[0], b, sigma=0.5, weights=ww)[1])(p2, w)
+    torch.testing.assert_close(F[1], fundamental_with_covariance(p1[0], p2[1], sigma=0.5, weights=w[1])[1])
+    F = vmap(vmap(fundamental_8point, in_dims=(None, 0)), in_dims=(0, None))(p1, p2)
+    torch.testing.assert_close(F[0, 1], fundamental_8point(p1[0], p2[1]), atol=1e-12, rtol=0)
+
+
+def test_nested_vmap_checks_every_pair():
+    """The pair (outer 0, inner 1) is related by a homography, so its F is not determined: a
+    direct call raises, and so must the nested vmap (it returned an F silently)."""
+    gen = torch.Generator().manual_seed(0)
+    p1 = torch.rand(2, 1, N, 2, generator=gen, dtype=torch.float64) * 500
+    H = torch.tensor([[1.1, 0.05, 20], [0.02, 0.9, -10], [1e-4, 2e-4, 1]], dtype=torch.float64)
+
+    def apply(p, H):
+        q = torch.cat([p, torch.ones_like(p[..., :1])], -1) @ H.mT
+        return q[..., :2] / q[..., 2:]
+
+    p2 = torch.stack([apply(p1[1], torch.linalg.inv(H)), apply(p1[0], H)])
+    with pytest.raises(ValueError, match="degenerate"):
+        fundamental_8point(p1[0], p2[1])
+    with pytest.raises(ValueError, match=r"degenerate at batch index \(0, 1, 0\)"):
+        vmap(vmap(fundamental_8point, in_dims=(None, 0)), in_dims=(0, None))(p1, p2)

@@ -80,8 +80,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.trials is not None and not MIN_TRIALS <= args.trials <= MAX_TRIALS:
         parser.error(f"--trials must be between {MIN_TRIALS} and {MAX_TRIALS}, got {args.trials}")
-    if not 0 <= args.seed < 2**63:
-        parser.error(f"--seed must be between 0 and 2**63 - 1, got {args.seed}")
+    if not 0 <= args.seed < 2**31:  # realpair seeds OpenCV's RNG, a C int
+        parser.error(f"--seed must be between 0 and 2**31 - 1, got {args.seed}")
     sigmas = args.sigmas
     names = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]
     if sigmas is not None and 0 in sigmas:

@@ -6,23 +6,42 @@ torch's own linalg checks do). A batch index then starts with the dims of the en
 """
 from __future__ import annotations
 
+from typing import Optional, Tuple
+
 import torch
 from torch import Tensor
-from torch._C._functorch import get_unwrapped, is_batchedtensor, is_functorch_wrapped_tensor, maybe_get_bdim
+from torch._C._functorch import get_unwrapped, is_batchedtensor, is_functorch_wrapped_tensor, maybe_get_bdim, maybe_get_level
 
 
 def values(x: Tensor) -> Tensor:
     """x's values, detached, as a plain tensor: beneath torch.func's wrappers (vmap, grad,
     jvp levels), with the batch dim of each enclosing vmap in front, outermost first."""
-    x = x.detach()
+    return values_of(x)[0]
+
+
+def values_of(*tensors: Optional[Tensor]) -> Tuple[Optional[Tensor], ...]:
+    """:func:`values` of several tensors at once, aligned: each has one leading dim per
+    enclosing vmap level, of size 1 where that vmap does not map it, so that they broadcast
+    against each other (a check that combines them sees every mapped combination)."""
+    xs = [None if x is None else x.detach() for x in tensors]
     if torch.compiler.is_compiling():
-        return x  # Dynamo traces torch.func's transforms itself, and not the calls below
-    while is_functorch_wrapped_tensor(x):
-        if is_batchedtensor(x):
-            x = get_unwrapped(x).movedim(maybe_get_bdim(x), 0)
-        else:
-            x = get_unwrapped(x)
-    return x
+        return tuple(xs)  # Dynamo traces torch.func's transforms itself, and not the calls below
+    while True:
+        levels = [maybe_get_level(x) for x in xs if x is not None and is_functorch_wrapped_tensor(x)]
+        if not levels:
+            return tuple(xs)
+        level = max(levels)  # the innermost transform first
+        at_level = [x is not None and is_functorch_wrapped_tensor(x) and maybe_get_level(x) == level for x in xs]
+        mapped = any(on and is_batchedtensor(x) for on, x in zip(at_level, xs))
+        for i, (on, x) in enumerate(zip(at_level, xs)):
+            if x is None:
+                continue
+            if on and is_batchedtensor(x):
+                xs[i] = get_unwrapped(x).movedim(maybe_get_bdim(x), 0)
+            elif on:
+                xs[i] = get_unwrapped(x)  # a grad or jvp level: no dim of its own
+            elif mapped:
+                xs[i] = x.unsqueeze(0)  # not mapped by this vmap: a size-1 dim
 
 
 def first_bad(bad: Tensor) -> str:

@@ -17,7 +17,7 @@ from ..autograd import _plain_eager
 from ..linalg import svd
 from ..uncertainty import _check_int
 from ._checks import check_finite as _check_finite
-from ._checks import check_nonzero, first_bad, values
+from ._checks import check_nonzero, first_bad, values, values_of
 from ._checks import eager_under_compile as _eager_under_compile
 from ._checks import empty as _empty
 
@@ -62,8 +62,7 @@ def _check_points(points1, points2, weights, op: str) -> None:
         return
     # F is determined only if the design matrix has rank 8: at least 8 correspondences in
     # general position (not fewer distinct ones, not all on a line or in too few with weight)
-    p1, p2 = values(points1), values(points2)
-    w = None if weights is None else values(weights)
+    p1, p2, w = values_of(points1, points2, weights)  # aligned under vmap: they broadcast
     with torch.no_grad():
         spread = (p1 - p1.mean(-2, keepdim=True)).abs().amax((-2, -1)).minimum(
             (p2 - p2.mean(-2, keepdim=True)).abs().amax((-2, -1)))
@@ -72,7 +71,7 @@ def _check_points(points1, points2, weights, op: str) -> None:
             raise ValueError(f"{op}(): all points of an image coincide at batch index {first_bad(flat)}")
         # structural rank deficiency leaves s_8 at rounding level (about 0.01 eps s_1 here),
         # while genuine minimal float32 samples reach s_8 ~ 70 eps s_1
-        S = torch.linalg.svdvals(_design(p1, p2, None if w is None else w.expand(p1.shape[:-1]))[0])
+        S = torch.linalg.svdvals(_design(p1, p2, w)[0])
         low = ~(S[..., 7] > 16 * torch.finfo(S.dtype).eps * S[..., 0])
         if bool(low.any()):
             raise ValueError(

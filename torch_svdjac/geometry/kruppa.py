@@ -133,8 +133,9 @@ def self_calibrate(
         TypeError: a tensor argument that is not a floating-point tensor, ``cov_Fs`` of another
             dtype than ``Fs``, ``image_size`` not a pair of numbers, ``iterations`` not an int.
         ValueError: a wrong shape, non-finite ``Fs``, ``cov_Fs`` or ``init``, a zero F, a
-            non-positive ``image_size`` or starting focal length, negative ``iterations``, or
-            residuals that are not finite at the start (a degenerate F).
+            non-positive ``image_size`` or starting focal length, negative ``iterations``,
+            residuals that are not finite at the start (a degenerate F), or (float64) Fs whose
+            residuals do not determine K at the start (pure translations, a repeated F).
 
     Example:
         >>> from torch_svdjac.geometry import make_scene
@@ -216,8 +217,8 @@ def self_calibrate(
                     if bool(flat.any()):
                         raise ValueError(
                             f"{op}(): the fundamental matrices of problem {_first_bad(flat)} do not determine the "
-                            "intrinsics (the residuals' Jacobian has rank below 4): pure translations, repeated "
-                            "or too few independent motions"
+                            "intrinsics at the start (the residuals' Jacobian has rank below 4): pure translations, "
+                            "repeated or too few independent motions, or an 'init' far from plausible intrinsics"
                         )
                 first = False
             H, g = J.mT @ J, J.mT @ r.unsqueeze(-1)

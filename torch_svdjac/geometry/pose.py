@@ -308,10 +308,10 @@ def rotation_vector(R: Tensor, R_ref: Tensor) -> Tensor:
     small = sin < 1e-8
     factor = torch.where(small, torch.ones_like(angle), angle / torch.where(small, torch.ones_like(sin), sin))
     omega = factor.unsqueeze(-1) * v
-    # Near π, v ~ sin θ carries no direction: the axis a comes from the symmetric part,
+    # Towards π, v ~ sin θ loses its direction: the axis a comes from the symmetric part,
     # (D + Dᵀ)/2 = cos θ I + (1 - cos θ) a aᵀ, its column of largest diagonal entry, with the sign of v.
     # (No data-dependent branch, so that torch.func.vmap maps it; denominators are 1 where unused.)
-    near_pi = (sin < 1e-3) & (cos < 0)
+    near_pi = cos < 0  # θ > π/2: v / |v| amplifies rounding by 1 / sin θ, the symmetric part does not
     eye = torch.eye(3, dtype=D.dtype, device=D.device)
     aat = ((D + D.mT) / 2 - cos[..., None, None] * eye) / torch.where(near_pi, 1 - cos, 1.0)[..., None, None]
     i = aat.diagonal(dim1=-2, dim2=-1).argmax(-1, keepdim=True)

@@ -11,6 +11,7 @@ import math
 import numbers
 from typing import NamedTuple, Optional, Sequence, Tuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -71,11 +72,17 @@ def _rotation_between(a: Tensor, b: Tensor) -> Tensor:
 
 
 def _is_real(x) -> bool:
+    """A real number: a Python or numpy number, or a one-element real tensor or array."""
+    if isinstance(x, (Tensor, np.ndarray, np.generic)):
+        x = torch.as_tensor(x)
+        return x.numel() == 1 and not x.is_complex() and x.dtype != torch.bool
     return isinstance(x, numbers.Real) and not isinstance(x, bool)
 
 
 def _check_pair(value, name: str, what: str) -> Tuple[float, float]:
     """A pair of finite numbers (a list or tuple of two); TypeError otherwise, ValueError if not finite."""
+    if isinstance(value, (Tensor, np.ndarray)) and value.ndim == 1:
+        value = value.tolist()
     if not isinstance(value, (tuple, list)) or len(value) != 2 or not all(_is_real(v) for v in value):
         raise TypeError(f"make_scene(): argument '{name}' must be a pair {what} of numbers, got {value!r}")
     if not all(math.isfinite(v) for v in value):
@@ -155,6 +162,8 @@ def make_scene(
     if generator is not None and not isinstance(generator, torch.Generator):
         raise TypeError(f"make_scene(): argument 'generator' must be a torch.Generator or None, got {type(generator).__name__}")
     if epipoles is not None:
+        if isinstance(epipoles, (Tensor, np.ndarray)):
+            epipoles = epipoles.tolist()  # a (2, 2) tensor or array
         if not isinstance(epipoles, (tuple, list)) or len(epipoles) != 2:
             raise TypeError(f"make_scene(): argument 'epipoles' must be a pair (e1, e2) of pixel positions, got {epipoles!r}")
         epipoles = tuple(_check_pair(e, "epipoles", "(x, y)") for e in epipoles)
@@ -162,7 +171,8 @@ def make_scene(
     if not 0 < near < far:
         raise ValueError(f"make_scene(): argument 'depth' must satisfy 0 < near < far, got {depth!r}")
     gen = generator if generator is not None else torch.Generator().manual_seed(0)
-    width, height = image_size
+    # numbers as given (ints stay ints), tensors and numpy numbers as Python numbers
+    width, height = (v.item() if isinstance(v, (Tensor, np.ndarray, np.generic)) else v for v in image_size)
     if K is None:
         if not _is_real(focal):
             raise TypeError(f"make_scene(): argument 'focal' must be a number, got {type(focal).__name__}")
@@ -243,6 +253,7 @@ def add_noise(points: Tensor, sigma: float, *, n_samples: Optional[int] = None,
         raise TypeError(f"{op}(): argument 'points' must be a floating-point tensor, got {got}")
     if not _is_real(sigma):
         raise TypeError(f"{op}(): argument 'sigma' must be a number, got {type(sigma).__name__}")
+    sigma = float(sigma)
     if not 0 <= sigma < math.inf:
         raise ValueError(f"{op}(): argument 'sigma' must be finite and >= 0, got {sigma!r}")
     if n_samples is not None:
