@@ -20,8 +20,31 @@ namespace {
 
 std::atomic<int64_t> g_path{0};
 
+// Gram-Schmidt, twice: makes cols[c] (an M-vector) a unit vector orthogonal to the orthonormal
+// cols[0..c). Returns its squared norm after the first projection (what of it lay outside their
+// span); a zero one is left unnormalised.
+template <typename T>
+T orthonormalize(T cols[][kSmallMax], int c, int M) {
+  T* x = cols[c];
+  T first = T(0);
+  for (int pass = 0; pass < 2; ++pass) {
+    for (int j = 0; j < c; ++j) {
+      T d = T(0);
+      for (int i = 0; i < M; ++i) d += cols[j][i] * x[i];
+      for (int i = 0; i < M; ++i) x[i] -= d * cols[j][i];
+    }
+    T n2 = T(0);
+    for (int i = 0; i < M; ++i) n2 += x[i] * x[i];
+    if (pass == 0) first = n2;
+    if (!(n2 > T(0))) break;
+    const T inv = T(1) / std::sqrt(n2);
+    for (int i = 0; i < M; ++i) x[i] *= inv;
+  }
+  return first;
+}
+
 // Orthonormal completion: appends unit columns cols[have..want) orthogonal to cols[0..have)
-// (each an M-vector), by Gram-Schmidt (twice) of the coordinate vector with the largest
+// (each an M-vector), by orthonormalize() of the coordinate vector with the largest
 // residual. Deterministic.
 template <typename T>
 void complete(T cols[][kSmallMax], int have, int want, int M) {
@@ -36,19 +59,8 @@ void complete(T cols[][kSmallMax], int have, int want, int M) {
         best = e;
       }
     }
-    T* x = cols[c];
-    for (int i = 0; i < M; ++i) x[i] = i == best ? T(1) : T(0);
-    for (int pass = 0; pass < 2; ++pass) {
-      for (int j = 0; j < c; ++j) {
-        T d = T(0);
-        for (int i = 0; i < M; ++i) d += cols[j][i] * x[i];
-        for (int i = 0; i < M; ++i) x[i] -= d * cols[j][i];
-      }
-      T n2 = T(0);
-      for (int i = 0; i < M; ++i) n2 += x[i] * x[i];
-      const T inv = T(1) / std::sqrt(n2);
-      for (int i = 0; i < M; ++i) x[i] *= inv;
-    }
+    for (int i = 0; i < M; ++i) cols[c][i] = i == best ? T(1) : T(0);
+    orthonormalize(cols, c, M);
   }
 }
 
@@ -182,23 +194,9 @@ void finish(const Lanes<T>& x, int w, int M, int N, bool full, T* U, T* S, T* Vh
   for (; have < K; ++have) {
     const int k = order[have];
     if (!(sigma[k] > T(0))) break;
-    T* c = u[have];
     const T inv = T(1) / sigma[k];
-    for (int i = 0; i < M; ++i) c[i] = x.g[k][i][w] * inv;
-    T n2 = T(0);
-    for (int pass = 0; pass < 2; ++pass) {
-      for (int j = 0; j < have; ++j) {
-        T d = T(0);
-        for (int i = 0; i < M; ++i) d += u[j][i] * c[i];
-        for (int i = 0; i < M; ++i) c[i] -= d * u[j][i];
-      }
-      n2 = T(0);
-      for (int i = 0; i < M; ++i) n2 += c[i] * c[i];
-      if (!(n2 > T(0.25))) break;
-      const T r = T(1) / std::sqrt(n2);
-      for (int i = 0; i < M; ++i) c[i] *= r;
-    }
-    if (!(n2 > T(0.25))) break;
+    for (int i = 0; i < M; ++i) u[have][i] = x.g[k][i][w] * inv;
+    if (!(orthonormalize(u, have, M) > T(0.25))) break;
   }
   complete(u, have, ku, M);
 

@@ -249,8 +249,7 @@ def _mahalanobis(x: Tensor, mean: Tensor, cov: Tensor, rank: Optional[int], op: 
                 f"rank={rank} (a float32 covariance may not resolve its small eigenvalues: compute it in float64)"
             )
     inv = torch.zeros_like(evals)
-    if rank > 0:
-        inv[-rank:] = 1.0 / evals[-rank:]
+    inv[-rank:] = 1.0 / evals[-rank:]  # rank >= 1: λ_max > 0 here
     d = (x.to(torch.float64) - mean.to(torch.float64)) @ evecs
     return (d.pow(2) * inv).sum(-1).sqrt().to(x.dtype), rank
 

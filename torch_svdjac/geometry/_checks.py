@@ -54,6 +54,22 @@ def _where(bad: Tensor) -> str:
     return f" at batch index {first_bad(bad)}" if bad.dim() else ""
 
 
+def check_float(x, name: str, op: str) -> None:
+    """TypeError unless x is a float32 or float64 tensor (the message names what it is)."""
+    if not isinstance(x, Tensor) or x.dtype not in (torch.float32, torch.float64):
+        got = x.dtype if isinstance(x, Tensor) else type(x).__name__
+        raise TypeError(f"{op}(): argument '{name}' must be a float32 or float64 tensor, got {got}")
+
+
+def check_intrinsics(K, name: str, op: str) -> None:
+    """K: a float32/float64 tensor of shape (3, 3) or (B, 3, 3), finite and invertible."""
+    check_float(K, name, op)
+    if K.dim() not in (2, 3) or K.shape[-2:] != (3, 3):
+        raise ValueError(f"{op}(): argument '{name}' must have shape (3, 3) or (B, 3, 3), got {tuple(K.shape)}")
+    check_finite(K, name, op, K.dim() - 2)
+    check_invertible(K, name, op)
+
+
 def check_finite(x: Tensor, name: str, op: str, batch_dims: int = 1) -> None:
     """ValueError naming the first batch index (of the leading ``batch_dims``) with a NaN or Inf."""
     v = values(x)

@@ -17,7 +17,7 @@ from ..autograd import _plain_eager
 from ..linalg import svd
 from ..uncertainty import _check_int
 from ._checks import check_finite as _check_finite
-from ._checks import check_nonzero, first_bad, values, values_of
+from ._checks import check_float, check_nonzero, first_bad, values, values_of
 from ._checks import eager_under_compile as _eager_under_compile
 from ._checks import empty as _empty
 
@@ -34,9 +34,7 @@ __all__ = [
 
 def _check_points(points1, points2, weights, op: str) -> None:
     for name, p in (("points1", points1), ("points2", points2)):
-        if not isinstance(p, Tensor) or p.dtype not in (torch.float32, torch.float64):
-            got = p.dtype if isinstance(p, Tensor) else type(p).__name__
-            raise TypeError(f"{op}(): argument '{name}' must be a float32 or float64 tensor, got {got}")
+        check_float(p, name, op)
         if p.dim() != 3 or p.shape[-1] != 2:
             raise ValueError(f"{op}(): argument '{name}' must have shape (B, N, 2), got {tuple(p.shape)}")
     if points1.shape != points2.shape:
@@ -390,8 +388,7 @@ def _check_F(F: Tensor, cov_F: Tensor, op: str, names=("F", "cov_F")) -> None:
         raise ValueError(f"{op}(): argument '{names[0]}' must have shape (B, 3, 3), got {tuple(getattr(F, 'shape', ()))}")
     if not isinstance(cov_F, Tensor) or cov_F.shape != (F.shape[0], 9, 9):
         raise ValueError(f"{op}(): argument '{names[1]}' must have shape (B, 9, 9), got {tuple(getattr(cov_F, 'shape', ()))}")
-    if F.dtype not in (torch.float32, torch.float64):
-        raise TypeError(f"{op}(): argument '{names[0]}' must be a float32 or float64 tensor, got {F.dtype}")
+    check_float(F, names[0], op)
     if cov_F.dtype != F.dtype:
         raise TypeError(f"{op}(): argument '{names[1]}' must have the dtype of '{names[0]}' ({F.dtype}), got {cov_F.dtype}")
     _check_finite(F, names[0], op)

@@ -14,10 +14,10 @@ from __future__ import annotations
 
 from typing import Optional, Tuple
 
-import torch
+import torch  # noqa: F401  (doctests)
 from torch import Tensor, nn
 
-from ._checks import check_finite, check_invertible
+from ._checks import check_intrinsics
 from .epipolar import Epipoles, _check_sigma, epipoles_with_covariance, fundamental_with_covariance
 from .pose import RelativePose, essential_from_fundamental_with_covariance, motion_with_covariance
 
@@ -74,13 +74,7 @@ class RelativePoseCovarianceHead(nn.Module):
         super().__init__()
         op = type(self).__name__
         for name, K in (("K1", K1), ("K2", K2)):
-            if not isinstance(K, Tensor) or K.dtype not in (torch.float32, torch.float64):
-                got = K.dtype if isinstance(K, Tensor) else type(K).__name__
-                raise TypeError(f"{op}(): argument '{name}' must be a float32 or float64 tensor, got {got}")
-            if K.dim() not in (2, 3) or K.shape[-2:] != (3, 3):
-                raise ValueError(f"{op}(): argument '{name}' must have shape (3, 3) or (B, 3, 3), got {tuple(K.shape)}")
-            check_finite(K, name, op, K.dim() - 2)
-            check_invertible(K, name, op)
+            check_intrinsics(K, name, op)
         self.fundamental = FundamentalCovarianceHead(_check_sigma(sigma, op))
         self.register_buffer("K1", K1.clone())
         self.register_buffer("K2", K2.clone())

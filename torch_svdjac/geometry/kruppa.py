@@ -154,8 +154,7 @@ def self_calibrate(
             raise ValueError(f"self_calibrate(): argument 'cov_Fs' must have shape {(*Fs.shape[:2], 9, 9)}, got {tuple(cov_Fs.shape)}")
         if cov_Fs.dtype != Fs.dtype:
             raise TypeError(f"{op}(): arguments 'Fs' ({Fs.dtype}) and 'cov_Fs' ({cov_Fs.dtype}) must have the same dtype")
-    if not bool(torch.isfinite(Fs).all()):
-        raise ValueError("self_calibrate(): argument 'Fs' has non-finite values")
+    _check_finite(Fs, "Fs", op, 2)
     _check_nonzero(Fs, "Fs", op)
     if cov_Fs is not None:
         _check_finite(cov_Fs, "cov_Fs", op, 2)
@@ -201,7 +200,8 @@ def self_calibrate(
             w = (torch.func.vmap(weights)(theta, Fflat, cov_Fs)
                  if cov_Fs is not None else torch.ones(B, 3 * P, dtype=Fs.dtype))
             r = batched_r(theta, Fflat) * w
-            J = batched_J(theta, Fflat) * w.unsqueeze(-1)
+            J_plain = batched_J(theta, Fflat)
+            J = J_plain * w.unsqueeze(-1)
             if first:  # NaN residuals would refuse every step and return the start as the answer
                 bad = ~(torch.isfinite(r).all(-1) & torch.isfinite(J).flatten(1).all(-1))
                 if bool(bad.any()):
@@ -213,7 +213,7 @@ def self_calibrate(
                 # every K; repeated Fs): the residuals' Jacobian has rank < 4 to rounding. (In
                 # float64, from float64 Fs; well-posed problems here have s_4 >= 1e-9.)
                 if Fs.dtype == torch.float64:
-                    flat = ~(torch.linalg.svdvals(batched_J(theta, Fflat))[:, -1] > 1e3 * torch.finfo(Fs.dtype).eps)
+                    flat = ~(torch.linalg.svdvals(J_plain)[:, -1] > 1e3 * torch.finfo(Fs.dtype).eps)
                     if bool(flat.any()):
                         raise ValueError(
                             f"{op}(): the fundamental matrices of problem {_first_bad(flat)} do not determine the "

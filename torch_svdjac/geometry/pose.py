@@ -15,7 +15,7 @@ from torch import Tensor
 
 from ..linalg import svd
 from ._checks import check_finite as _check_finite
-from ._checks import check_invertible, first_bad, values
+from ._checks import check_float, check_invertible, first_bad, values
 from ._checks import eager_under_compile as _eager_under_compile
 from ._checks import empty as _empty
 from .epipolar import _check_F, normalize_fundamental
@@ -202,9 +202,7 @@ def relative_pose(E: Tensor, points1: Tensor, points2: Tensor, K1: Tensor, K2: T
 
 def _check_pose_inputs(E, points1, points2, op):
     for name, t in (("E", E), ("points1", points1), ("points2", points2)):
-        if not isinstance(t, Tensor) or t.dtype not in (torch.float32, torch.float64):
-            got = t.dtype if isinstance(t, Tensor) else type(t).__name__
-            raise TypeError(f"{op}(): argument '{name}' must be a float32 or float64 tensor, got {got}")
+        check_float(t, name, op)
     for name, t in (("points1", points1), ("points2", points2)):
         if t.dtype != E.dtype:
             raise TypeError(f"{op}(): argument '{name}' must have the dtype of 'E' ({E.dtype}), got {t.dtype}")
