@@ -140,7 +140,8 @@ case "$so" in
   "$WORK/src/"*) ;;
   *) echo "sanitize.sh: FAILED: imported $so, not the sanitized build" >&2; exit 1 ;;
 esac
-ldd "$so" | grep -q libasan || { echo "sanitize.sh: FAILED: $so is not linked with libasan" >&2; exit 1; }
+# (grep without -q: under pipefail, grep -q quitting early can make ldd die of SIGPIPE and fail the check)
+ldd "$so" | grep libasan >/dev/null || { echo "sanitize.sh: FAILED: $so is not linked with libasan" >&2; exit 1; }
 echo "sanitize.sh: running pytest ${TESTS[*]}"
 start=$SECONDS
 set +e
