@@ -104,6 +104,15 @@ def test_bad_tolerance(op, tol):
         OPS[op](torch.eye(3, dtype=torch.float64), degenerate_tol=tol)
 
 
+@pytest.mark.parametrize("op", ["svdvals", "svd_jacobian"])
+def test_huge_integer_tolerance_named_without_its_digits(op):
+    """10**400 is finite as an int but not as a float: the message says so instead of calling
+    it "not finite" and printing 401 digits."""
+    for tol, words in [(10**400, "an integer"), (-(10**400), "a negative integer")]:
+        with pytest.raises(ValueError, match=f"got {words} of 401 digits, beyond float's range$"):
+            OPS[op](torch.eye(3, dtype=torch.float64), degenerate_tol=tol)
+
+
 @pytest.mark.parametrize("op", ["svd", "svdvals", "svd_jacobian"])
 def test_tensor_tolerance_refused(op):
     with pytest.raises(TypeError, match="argument 'degenerate_tol' must be a Python float or None, not a Tensor"):

@@ -339,6 +339,9 @@ class TestInputs:
         # small sizes exactly (both sides used to round to the same 3 digits of GB)
         with pytest.raises(ValueError, match=r"needs 2304 bytes \(dU 1024 bytes, dS 256 bytes, dVh 1024 bytes\), more than max_bytes = 2303 bytes"):
             torch_svdjac.svd_jacobian(torch.zeros(4, 4), max_bytes=2303)
+        # a fractional budget is stated as given (it was rounded down: 1.5 read "1 bytes")
+        with pytest.raises(ValueError, match=r"more than max_bytes = 1\.5 bytes\."):
+            torch_svdjac.svd_jacobian(torch.zeros(4, 4), max_bytes=1.5)
 
     def test_budget_refused_under_dynamic_shapes(self):
         """Under torch.compile with dynamic shapes the sizes are symbolic: the message still

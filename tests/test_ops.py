@@ -211,6 +211,56 @@ class TestOperatorChecks:
             ops.svd_jvp(torch.zeros(4, 3, dtype=torch.float64), U, S[:2], Vh, False, None)
 
 
+    def test_fake_kernels_check_like_the_kernels(self, gen):
+        """Traced (fake tensors: torch.compile, opcheck), a call with inconsistent arguments
+        fails as the C++ kernel does, with the same exception type and message, instead of
+        producing an output of some shape."""
+        from torch._subclasses.fake_tensor import FakeTensorMode
+
+        f64 = torch.float64
+        U, S, Vh = ops.svd(torch.randn(2, 4, 3, generator=gen, dtype=f64), False)
+        bad_calls = [
+            (ops.svd_backward, (torch.zeros(2, 3, 3, dtype=f64), None, None, U, S, Vh, False, None)),
+            (ops.svd_backward, (None, torch.zeros(2, 3), None, U, S, Vh, False, None)),
+            (ops.svd_backward, (None, None, torch.zeros(2, 3, 4, dtype=f64), U, S, Vh, False, None)),
+            (ops.svd_backward, (None, None, None, U, S, Vh, True, None)),
+            (ops.svd_backward, (None, S, None, U[0, 0], S, Vh, False, None)),
+            (ops.svd_jvp, (torch.zeros(2, 3, 4, dtype=f64), U, S, Vh, False, None)),
+            (ops.svd_jvp, (torch.zeros(2, 4, 3, dtype=f64), U, S[:, :2], Vh, False, None)),
+            (ops.svd_jvp, (torch.zeros(2, 4, 3, dtype=f64), U, S, Vh[:1], False, None)),
+            (ops.svd_jacobian, (U, S[:, :2], Vh, None)),
+            (ops.svd_jacobian, (U.float(), S, Vh, None)),
+            (ops.svd_jacobian, (U.to(torch.complex128), S, Vh, None)),
+            (ops.svd_with_jacobian, (torch.ones(3, dtype=f64), None)),
+            (ops.svd, (torch.ones(3, 3, dtype=torch.int32), False)),
+        ]
+
+        def outcome(op, args, mode=None):
+            try:
+                if mode is None:
+                    op(*args)
+                else:
+                    with mode:
+                        op(*[mode.from_tensor(a) if isinstance(a, torch.Tensor) else a for a in args])
+            except Exception as e:  # noqa: BLE001 (compared below)
+                # dtype names differ (C++ "Double", Python "torch.float64")
+                message = str(e).splitlines()[0]
+                for c, py in [("Double", "torch.float64"), ("Float", "torch.float32"), ("Int", "torch.int32")]:
+                    message = message.replace(f" {c}", f" {py}")
+                return type(e), message
+            return None
+
+        for op, args in bad_calls:
+            real = outcome(op, args)
+            assert real is not None and issubclass(real[0], (TypeError, ValueError, NotImplementedError)), real
+            assert outcome(op, args, FakeTensorMode()) == real, op
+        # and consistent arguments still trace
+        with FakeTensorMode() as mode:
+            u, s, vh = (mode.from_tensor(t) for t in (U, S, Vh))
+            assert ops.svd_backward(u, s, vh, u, s, vh, False, None).shape == (2, 4, 3)
+            assert ops.svd_jacobian(u, s, vh, None)[0].shape == (2, 4, 3, 4, 3)
+
+
 def test_set_path_refuses_unknown_paths():
     """set_path takes the names; the private operator under it refuses codes that name no
     path (7 used to be stored, and get_path then failed)."""

@@ -90,9 +90,48 @@ def _factor_shapes(A_shape, full_matrices):
     )
 
 
+def _check_matrix_fake(t: Tensor, op: str, name: str) -> None:
+    """The C++ check_matrix() of csrc/common.cpp, for fake tensors (same messages and types)."""
+    torch._check_not_implemented(
+        not t.is_complex(), lambda: f"{op}(): argument '{name}' is complex; complex inputs are not supported yet"
+    )
+    torch._check_type(
+        t.dtype in (torch.float32, torch.float64),
+        lambda: f"{op}(): argument '{name}' must be float32 or float64, got {t.dtype}",
+    )
+    torch._check_value(
+        t.dim() >= 2, lambda: f"{op}(): argument '{name}' must have at least 2 dimensions (..., M, N), got {t.dim()}"
+    )
+
+
+def _check_like_fake(t: Tensor, ref: Tensor, op: str, name: str, shape) -> None:
+    """The C++ check_like() of csrc/common.cpp, for fake tensors (same messages and types)."""
+    torch._check_type(
+        t.dtype == ref.dtype, lambda: f"{op}(): argument '{name}' must have dtype {ref.dtype}, got {t.dtype}"
+    )
+    torch._check_value(
+        tuple(t.shape) == tuple(shape),
+        lambda: f"{op}(): argument '{name}' must have shape {list(shape)}, got {list(t.shape)}",
+    )
+
+
+def _check_factors_fake(U: Tensor, S: Tensor, Vh: Tensor, full_matrices: bool, op: str):
+    """The C++ check_factors() of csrc/svd.cpp for fake tensors: the (M, N, K) of the factors
+    of one (..., M, N) input, so that a traced call fails where the kernel would."""
+    _check_matrix_fake(U, op, "U")
+    _check_matrix_fake(Vh, op, "Vh")
+    M, N = U.shape[-2], Vh.shape[-1]
+    K = torch.sym_min(M, N)
+    batch = tuple(U.shape[:-2])
+    _check_like_fake(U, U, op, "U", (*batch, M, M if full_matrices else K))
+    _check_like_fake(S, U, op, "S", (*batch, K))
+    _check_like_fake(Vh, U, op, "Vh", (*batch, N if full_matrices else K, N))
+    return M, N, K
+
+
 @torch.library.register_fake("svdjac::svd")
 def _svd_fake(A, full_matrices):
-    torch._check(A.dim() >= 2, lambda: "svd(): argument 'A' must have at least 2 dimensions")
+    _check_matrix_fake(A, "svd", "A")
     u, s, vh = _factor_shapes(A.shape, full_matrices)
     return A.new_empty(u), A.new_empty(s), A.new_empty(vh)
 
@@ -104,23 +143,30 @@ def _svd_differentiable_fake(A, full_matrices, tol):
 
 @torch.library.register_fake("svdjac::svd_backward")
 def _svd_backward_fake(gU, gS, gVh, U, S, Vh, full_matrices, tol):
+    _check_factors_fake(U, S, Vh, full_matrices, "svd_backward")
+    for name, g, like in (("gU", gU, U), ("gS", gS, S), ("gVh", gVh, Vh)):
+        if g is not None:
+            _check_like_fake(g, U, "svd_backward", name, like.shape)
     return U.new_empty((*U.shape[:-1], Vh.shape[-1]))
 
 
 @torch.library.register_fake("svdjac::svd_jvp")
 def _svd_jvp_fake(dA, U, S, Vh, full_matrices, tol):
+    M, N, _ = _check_factors_fake(U, S, Vh, full_matrices, "svd_jvp")
+    _check_like_fake(dA, U, "svd_jvp", "dA", (*U.shape[:-2], M, N))
     return U.new_empty(U.shape), S.new_empty(S.shape), Vh.new_empty(Vh.shape)
 
 
 @torch.library.register_fake("svdjac::svd_jacobian")
 def _svd_jacobian_fake(U, S, Vh, tol):
-    *batch, M, K = U.shape
-    N = Vh.shape[-1]
+    M, N, K = _check_factors_fake(U, S, Vh, False, "svd_jacobian")
+    batch = U.shape[:-2]
     return U.new_empty((*batch, M, K, M, N)), U.new_empty((*batch, K, M, N)), U.new_empty((*batch, K, N, M, N))
 
 
 @torch.library.register_fake("svdjac::svd_with_jacobian")
 def _svd_with_jacobian_fake(A, tol):
+    _check_matrix_fake(A, "svd_jacobian", "A")  # the C++ operator names the public function
     U, S, Vh = _svd_fake(A, False)
     return (U, S, Vh, *_svd_jacobian_fake(U, S, Vh, tol))
 

@@ -128,7 +128,7 @@ def svd_jacobian(
         raise ValueError(
             f"svd_jacobian(): the Jacobian of argument 'A' with shape {tuple(A.shape)} ({A.dtype}) needs "
             f"{_size(nbytes)} (dU {_size(per * M * K * M * N)}, dS {_size(per * K * M * N)}, dVh {_size(per * K * N * M * N)}), "
-            f"more than max_bytes = {_size(math.floor(max_bytes))}. Pass a larger max_bytes, split the batch, or use "
+            f"more than max_bytes = {_size(max_bytes)}. Pass a larger max_bytes, split the batch, or use "
             "vector-Jacobian / Jacobian-vector products through torch_svdjac.svd (O(N³) each)."
         )
     with _as_op("svd_jacobian"):

@@ -65,7 +65,11 @@ def _check_tol(degenerate_tol, op: str) -> Optional[float]:
         raise TypeError(f"{op}(): argument 'degenerate_tol' must be a Python float or None, got {type(degenerate_tol).__name__}")
     tol = _as_float(degenerate_tol)
     if not (math.isfinite(tol) and tol >= 0.0):
-        raise ValueError(f"{op}(): argument 'degenerate_tol' must be a finite number >= 0, got {degenerate_tol!r}")
+        got = repr(degenerate_tol)
+        if isinstance(degenerate_tol, numbers.Integral) and math.isinf(tol):
+            sign = "a negative" if tol < 0 else "an"
+            got = f"{sign} integer of {len(str(abs(int(degenerate_tol))))} digits, beyond float's range"
+        raise ValueError(f"{op}(): argument 'degenerate_tol' must be a finite number >= 0, got {got}")
     return tol
 
 
