@@ -5,7 +5,9 @@
 // product of the rotations. One-sided Jacobi never forms A^T A, so small singular values keep
 // their relative accuracy, and the relative orthogonality test makes U orthogonal to ~eps even
 // for tiny columns. A is scaled by a power of two so that its largest entry lies in [0.5, 1):
-// no squared entry overflows, and scaling back is exact.
+// no squared entry overflows, and scaling back is exact. The rotations run in double for
+// float32 input too (at no cost here: W lanes of doubles are one AVX-512 vector), so that float32
+// columns down to the smallest subnormal keep their squares, dot products and norms in range.
 #include <algorithm>
 #include <atomic>
 #include <cmath>
@@ -67,9 +69,10 @@ void complete(T cols[][kSmallMax], int have, int want, int M) {
 
 constexpr int W = 8;  // matrices rotated together, one per SIMD lane
 
-// Working set of W tall (M >= N) matrices, lane-minor so the loops over w vectorise.
-template <typename T>
+// Working set of W tall (M >= N) matrices, lane-minor so the loops over w vectorise; in
+// double whatever the input type.
 struct Lanes {
+  using T = double;
   T g[kSmallMax][kSmallMax][W];  // g[k][i][w]: column k of G of lane w
   T v[kSmallMax][kSmallMax][W];  // v[k][j][w]: column k of V of lane w
   int exponent[W];
@@ -77,14 +80,15 @@ struct Lanes {
 
 // Loads up to W matrices (the rest of the lanes are zero) as G = A 2^-e, V = I. Entry (r, c)
 // of the tall matrix of lane w is a[w * bs + r * rs + c * cs].
-template <typename T>
-bool load(Lanes<T>& x, const T* a, int64_t bs, int64_t rs, int64_t cs, int n, int M, int N) {
+template <typename In>
+bool load(Lanes& x, const In* a, int64_t bs, int64_t rs, int64_t cs, int n, int M, int N) {
+  using T = Lanes::T;
   bool finite = true;
   for (int w = 0; w < W; ++w) {
     T amax = T(0);
     for (int k = 0; k < N; ++k)
       for (int i = 0; i < M; ++i) {
-        const T value = w < n ? a[w * bs + i * rs + k * cs] : T(0);
+        const T value = w < n ? T(a[w * bs + i * rs + k * cs]) : T(0);
         finite = finite && std::isfinite(value);
         x.g[k][i][w] = value;
         amax = std::max(amax, std::abs(value));
@@ -105,15 +109,49 @@ bool load(Lanes<T>& x, const T* a, int64_t bs, int64_t rs, int64_t cs, int n, in
   return finite;
 }
 
+// 2^-e for m = f 2^e (f in [0.5, 1)): scales m to [0.5, 1), exactly; for a subnormal m only as
+// far as a finite power of two goes (to ~1e-13 at worst, where squares are still normal).
+double power_of_two_scale(double m) {
+  int e;
+  std::frexp(m, &e);
+  return std::ldexp(1.0, std::min(-e, std::numeric_limits<double>::max_exponent - 2));
+}
+
+// alpha = |g_p|^2, beta = |g_q|^2 and gamma = g_p . g_q of lane w, computed on the pair scaled
+// by a power of two that brings its largest entry to [0.5, 1), for pairs whose unscaled sums
+// underflow (the squares of columns under ~1e-154, float64). Left alone for a zero pair.
+__attribute__((noinline)) void scaled_pair_sums(const Lanes& x, int p, int q, int w, int M, double& alpha,
+                                                double& beta, double& gamma) {
+  double m = 0.0;
+  for (int i = 0; i < M; ++i) m = std::max({m, std::abs(x.g[p][i][w]), std::abs(x.g[q][i][w])});
+  if (!(m > 0.0)) return;
+  const double scale = power_of_two_scale(m);
+  alpha = beta = gamma = 0.0;
+  for (int i = 0; i < M; ++i) {
+    const double a = x.g[p][i][w] * scale, b = x.g[q][i][w] * scale;
+    alpha += a * a;
+    beta += b * b;
+    gamma += a * b;
+  }
+}
+
 // Cyclic one-sided Jacobi on all lanes until every pair of every lane is orthogonal to
 // working precision. A lane that has converged gets identity rotations (c = 1, s = 0 exactly),
 // so its result does not depend on the other lanes.
-template <typename T>
-SVDJAC_HOT void rotate_until_orthogonal(Lanes<T>& x, int M, int N) {
-  // |g_p . g_q| <= M eps |g_p| |g_q| is the convergence test: the rounding error of the
-  // computed dot product is itself ~sqrt(M) eps |g_p| |g_q|, so a plain eps bound can be
-  // unreachable (columns of very different norms keep re-rotating and lose orthogonality).
-  const T tol = T(M) * std::numeric_limits<T>::epsilon();
+template <typename In>
+SVDJAC_HOT void rotate_until_orthogonal(Lanes& x, int M, int N) {
+  using T = Lanes::T;
+  // |g_p . g_q| <= M eps |g_p| |g_q| is the convergence test (eps of the input type): the
+  // rounding error of the computed dot product is itself ~sqrt(M) eps |g_p| |g_q|, so a plain
+  // eps bound can be unreachable (columns of very different norms keep re-rotating and lose
+  // orthogonality).
+  const T tol = T(M) * T(std::numeric_limits<In>::epsilon());
+  // The test is squared, gamma^2 > tol^2 alpha beta, which is exact to rounding while tol^2 alpha
+  // beta is a normal number with room for rounding. Below that (columns under ~1e-65 of the
+  // largest entry, in float64) the pair's sums are recomputed on the pair scaled by a power of
+  // two (scaled_pair_sums; the rotation depends only on their ratios), and where they are still
+  // that small (one column tiny beside a large one) the test is taken unsquared.
+  const T safe = std::numeric_limits<T>::min() / (std::numeric_limits<T>::epsilon() * tol * tol);
   for (int sweep = 0; sweep < 40; ++sweep) {
     int rotations = 0;
     for (int p = 0; p < N - 1; ++p) {
@@ -128,7 +166,9 @@ SVDJAC_HOT void rotate_until_orthogonal(Lanes<T>& x, int M, int N) {
             beta += x.g[q][i][w] * x.g[q][i][w];
             gamma += x.g[p][i][w] * x.g[q][i][w];
           }
-          const bool rotate = gamma * gamma > tol * tol * alpha * beta;
+          if (!(alpha * beta >= safe)) scaled_pair_sums(x, p, q, w, M, alpha, beta, gamma);
+          const bool rotate = alpha * beta >= safe ? gamma * gamma > tol * tol * alpha * beta
+                                                   : std::abs(gamma) > tol * std::sqrt(alpha) * std::sqrt(beta);
           rotations += rotate;
           const T zeta = (beta - alpha) / (T(2) * (rotate ? gamma : T(1)));
           const T t = std::abs(zeta) < T(1) / std::numeric_limits<T>::epsilon()
@@ -159,17 +199,32 @@ SVDJAC_HOT void rotate_until_orthogonal(Lanes<T>& x, int M, int N) {
 // s_k = |g_k| sorted descending, u_k = g_k / s_k (completed where s_k <= eps s_max), V from
 // the rotations, scaled back by 2^e. Writes row-major U (M x ku), S (N), Vh (kv x N) of the
 // tall matrix of lane w.
-template <typename T>
-void finish(const Lanes<T>& x, int w, int M, int N, bool full, T* U, T* S, T* Vh) {
-  constexpr T eps = std::numeric_limits<T>::epsilon();
+template <typename Out>
+void finish(const Lanes& x, int w, int M, int N, bool full, Out* U, Out* S, Out* Vh) {
+  using T = Lanes::T;
+  constexpr T eps = std::numeric_limits<Out>::epsilon();
   const int K = N, ku = full ? M : K;
   T sigma[kSmallMax];
+  T scale[kSmallMax], norm[kSmallMax];  // u_k = (g_k scale_k) / norm_k, sigma_k = norm_k / scale_k
   int order[kSmallMax];
   for (int k = 0; k < N; ++k) {
     T n2 = T(0);
     for (int i = 0; i < M; ++i) n2 += x.g[k][i][w] * x.g[k][i][w];
-    sigma[k] = std::sqrt(n2);
+    scale[k] = T(1);
     order[k] = k;
+    if (n2 < std::numeric_limits<T>::min() / std::numeric_limits<T>::epsilon()) {
+      // The squares of a tiny column underflow (float64 columns under ~1e-154 of the largest
+      // entry): its norm is taken of the column scaled by a power of two.
+      T m = T(0);
+      for (int i = 0; i < M; ++i) m = std::max(m, std::abs(x.g[k][i][w]));
+      if (m > T(0)) {
+        scale[k] = power_of_two_scale(m);
+        n2 = T(0);
+        for (int i = 0; i < M; ++i) n2 += (x.g[k][i][w] * scale[k]) * (x.g[k][i][w] * scale[k]);
+      }
+    }
+    norm[k] = std::sqrt(n2);
+    sigma[k] = scale[k] == T(1) ? norm[k] : norm[k] / scale[k];
   }
   // Descending; ties keep column order (insertion sort: stable, N <= 8).
   for (int k = 1; k < N; ++k)
@@ -181,7 +236,7 @@ void finish(const Lanes<T>& x, int w, int M, int N, bool full, T* U, T* S, T* Vh
   for (; have < K; ++have) {
     const int k = order[have];
     if (!(sigma[k] > eps * smax)) break;
-    const T inv = T(1) / sigma[k];
+    const T inv = scale[k] / norm[k];
     for (int i = 0; i < M; ++i) u[have][i] = x.g[k][i][w] * inv;
   }
   // A column at or below eps * s_max still carries u_k's direction when A is graded (Jacobi
@@ -193,19 +248,18 @@ void finish(const Lanes<T>& x, int w, int M, int N, bool full, T* U, T* S, T* Vh
   // dS_k/dA = u_k v_k^T was wrong where degenerate_tol is set below eps * s_max.)
   for (; have < K; ++have) {
     const int k = order[have];
-    if (!(sigma[k] > T(0))) break;
-    const T inv = T(1) / sigma[k];
-    for (int i = 0; i < M; ++i) u[have][i] = x.g[k][i][w] * inv;
+    if (!(norm[k] > T(0))) break;
+    for (int i = 0; i < M; ++i) u[have][i] = (x.g[k][i][w] * scale[k]) / norm[k];
     if (!(orthonormalize(u, have, M) > T(0.25))) break;
   }
   complete(u, have, ku, M);
 
   for (int i = 0; i < M; ++i)
-    for (int c = 0; c < ku; ++c) U[i * ku + c] = u[c][i];
+    for (int c = 0; c < ku; ++c) U[i * ku + c] = static_cast<Out>(u[c][i]);
   for (int c = 0; c < K; ++c) {
     const int k = order[c];
-    S[c] = std::ldexp(sigma[k], x.exponent[w]);
-    for (int j = 0; j < N; ++j) Vh[c * N + j] = x.v[k][j][w];
+    S[c] = static_cast<Out>(std::ldexp(sigma[k], x.exponent[w]));
+    for (int j = 0; j < N; ++j) Vh[c * N + j] = static_cast<Out>(x.v[k][j][w]);
   }
 }
 
@@ -240,11 +294,11 @@ bool small_svd(const T* a, int64_t bs, int64_t rs, int64_t cs, int64_t count, in
   // A wide matrix is handled through A^T = U' S V'^T, i.e. A = V' S U'^T.
   const int tm = wide ? N : M, tn = wide ? M : N;
   const int64_t trs = wide ? cs : rs, tcs = wide ? rs : cs;
-  Lanes<T> x;
+  Lanes x;
   for (int64_t start = 0; start < count; start += W) {
     const int n = static_cast<int>(std::min<int64_t>(W, count - start));
     finite = load(x, a + start * bs, bs, trs, tcs, n, tm, tn) && finite;
-    rotate_until_orthogonal(x, tm, tn);
+    rotate_until_orthogonal<T>(x, tm, tn);
     for (int w = 0; w < n; ++w) {
       const int64_t m = start + w;
       T* u = U + m * M * ku;

@@ -1,4 +1,6 @@
 """Accuracy of the fused small-matrix SVD against LAPACK on random and adversarial inputs."""
+import math
+
 import mpmath
 import pytest
 import torch
@@ -144,3 +146,43 @@ def test_tiny_singular_value_of_a_graded_matrix_keeps_its_vector(shape):
         U, S, V = mpmath.svd_r(mpmath.matrix(A.tolist()))
         exact = torch.tensor([[float(U[i, K - 1] * V[K - 1, j]) for j in range(N)] for i in range(M)], dtype=torch.float64)
     torch.testing.assert_close(g, exact, atol=1e-10, rtol=0)
+
+
+TINY_SCALES = [(torch.float32, 1e-6), (torch.float32, 1e-12), (torch.float32, 1e-21), (torch.float32, 1e-30),
+               (torch.float64, 1e-12), (torch.float64, 1e-100), (torch.float64, 1e-160), (torch.float64, 1e-300)]
+
+
+@pytest.mark.parametrize("dtype, t", TINY_SCALES)
+def test_tiny_scales_keep_relative_accuracy(dtype, t):
+    """A = diag(1, t [[1, 1], [0, 1]]) has S = (1, φt, t/φ). The kernel's orthogonality test
+    squared the dot product (~t²) of the two small columns, which underflowed for t below ~6e-12
+    (float32) or ~1e-81 (float64): they were never rotated, S came out as their norms (√2 t, t)
+    and dS/dA was O(1) wrong. Checked against 60-digit mpmath: S to a few eps relative,
+    dS_k/dA = u_k v_kᵀ to a few eps."""
+    A = torch.zeros(3, 3, dtype=torch.float64)
+    A[0, 0] = 1.0
+    A[1:, 1:] = t * torch.tensor([[1.0, 1.0], [0.0, 1.0]], dtype=torch.float64)
+    A = A.to(dtype)
+    Ag = A.clone().requires_grad_()
+    U, S, Vh = torch_svdjac.svd(Ag, degenerate_tol=0.0)
+    grads = [torch.autograd.grad(S[k], Ag, retain_graph=True)[0] for k in range(3)]
+    with mpmath.workdps(60 + round(-math.log10(t))):  # mpmath's own tolerance is relative to its precision
+        Um, Sm, Vm = mpmath.svd_r(mpmath.matrix(A.double().tolist()))
+        exact_S = [float(Sm[k]) for k in range(3)]
+        exact_g = [[[float(Um[i, k] * Vm[k, j]) for j in range(3)] for i in range(3)] for k in range(3)]
+    eps = torch.finfo(dtype).eps
+    for k in range(3):
+        assert abs(float(S[k]) - exact_S[k]) <= 4 * eps * exact_S[k], (k, float(S[k]), exact_S[k])
+        torch.testing.assert_close(grads[k].double(), torch.tensor(exact_g[k], dtype=torch.float64), atol=8 * eps, rtol=0)
+
+
+@pytest.mark.parametrize("dtype, s", [(torch.float32, 1e-23), (torch.float64, 1e-170)])
+def test_tiny_diagonal_entry_keeps_its_sign(dtype, s):
+    """diag(1, -s) with s² below the smallest subnormal: the column norm underflowed to 0, so S
+    was (1, 0) and u_2 an arbitrary completion, dS_2/dA[1, 1] = +1 instead of -1."""
+    A = torch.diag(torch.tensor([1.0, -s], dtype=torch.float64)).to(dtype).requires_grad_()
+    U, S, Vh = torch_svdjac.svd(A, degenerate_tol=0.0)
+    assert float(S[1]) == float(torch.tensor(s, dtype=dtype))
+    (g,) = torch.autograd.grad(S[1], A)
+    assert g.tolist() == [[0.0, 0.0], [0.0, -1.0]]
+    torch.testing.assert_close((U * S) @ Vh, A.detach(), atol=0, rtol=0)
