@@ -9,7 +9,10 @@ adds the other public functions, backward and forward mode through non-contiguou
 non-finite entries in float32 and in non-contiguous batches, and more layouts.
 """
 import math
+import os
 import re
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -62,6 +65,24 @@ def test_not_a_tensor(op, value):
 def test_sparse_refused(op, make):
     with pytest.raises(TypeError, match=rf"{op}\(\): argument 'A' must be a dense \(strided\) tensor, got layout"):
         ALL_OPS[op](make(torch.eye(3, dtype=torch.float64)))
+
+
+@pytest.mark.parametrize("op", sorted(ALL_OPS))
+@pytest.mark.parametrize("layout", [torch.strided, torch.jagged])
+def test_nested_refused(op, layout):
+    """A nested tensor of the strided kind reports layout torch.strided: it passed the check and
+    failed in the dispatcher ("Could not run 'svdjac::svd' ... 'AutogradNestedTensor'")."""
+    A = torch.nested.nested_tensor([torch.eye(3), torch.eye(3)], layout=layout)
+    with pytest.raises(TypeError, match=rf"{op}\(\): argument 'A' must be a dense \(strided\) tensor, got (a nested tensor|layout)"):
+        ALL_OPS[op](A)
+
+
+def test_bad_kernel_path_in_the_environment():
+    """A bad SVDJAC_PATH named set_path's argument, which the user never passed."""
+    env = dict(os.environ, SVDJAC_PATH="LAPACK")
+    out = subprocess.run([sys.executable, "-c", "import torch_svdjac"], env=env, capture_output=True, text=True)
+    assert out.returncode != 0
+    assert "ValueError: the environment variable SVDJAC_PATH must be one of ['auto', 'lapack'] (or unset), got 'LAPACK'" in out.stderr
 
 
 def test_finite_differences_refuse_meta():

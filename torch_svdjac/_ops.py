@@ -219,4 +219,11 @@ def _svd_with_jacobian_vmap(info, in_dims, A, tol):
     return svd_with_jacobian(_to_front(A, in_dims[0], info.batch_size), tol), (0,) * 6
 
 
-set_path(os.environ.get("SVDJAC_PATH", "auto"))
+def _path_from_environment() -> str:
+    path = os.environ.get("SVDJAC_PATH", "auto")
+    if path not in _PATHS:
+        raise ValueError(f"the environment variable SVDJAC_PATH must be one of {sorted(_PATHS)} (or unset), got {path!r}")
+    return path
+
+
+set_path(_path_from_environment())

@@ -103,6 +103,7 @@ def svd_jacobian(
         and A.dtype in _REAL_DTYPES
         and A.ndim >= 2
         and A.layout is torch.strided
+        and not A.is_nested
         and not (A.requires_grad and torch.is_grad_enabled())
         and not torch.compiler.is_compiling()  # Dynamo cannot trace the next check
         # No torch.func transform. (Today's torch.func.jvp also opens a forward-AD level, which

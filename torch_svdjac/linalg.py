@@ -40,8 +40,9 @@ def _check_matrix(A, name: str, op: str) -> None:
         )
     if A.dtype not in _REAL_DTYPES:
         raise TypeError(f"{op}(): argument '{name}' must be float32 or float64, got {A.dtype}")
-    if A.layout is not torch.strided:
-        raise TypeError(f"{op}(): argument '{name}' must be a dense (strided) tensor, got layout {A.layout}")
+    if A.layout is not torch.strided or A.is_nested:
+        got = "a nested tensor" if A.is_nested else f"layout {A.layout}"
+        raise TypeError(f"{op}(): argument '{name}' must be a dense (strided) tensor, got {got}")
     if A.dim() < 2:
         raise ValueError(
             f"{op}(): argument '{name}' must have at least 2 dimensions (..., M, N), got shape {tuple(A.shape)}"
@@ -107,7 +108,10 @@ def svd(A: Tensor, full_matrices: bool = False, *, degenerate_tol: Optional[floa
     * at repeated singular values, exact for every loss invariant to rotations inside each
       repeated cluster — functions of ``S``, subspace projectors such as ``U[:, :2] @ U[:, :2].T``,
       null vectors up to sign, and ``R = U W Vh`` from an essential matrix; and at zero
-      singular values, likewise for losses invariant to the sign split between ``u_k`` and ``v_k``;
+      singular values of a square matrix, likewise for losses invariant to the sign split
+      between ``u_k`` and ``v_k`` (of a non-square one, a loss that sees ``s_k`` only through
+      ``u_k s_k``, such as the reconstruction, loses the part of ``dA`` outside ``A``'s column
+      or row space: a 0/0 there, see the README);
     * finite but *not* exact for losses that depend on how a repeated cluster is split
       (e.g. on ``U[:, 0]`` alone when ``s_0 = s_1``): no derivative exists there.
 

@@ -178,6 +178,19 @@ def test_bad_covariance_arguments():
             fn(zero, C)
         with pytest.raises(ValueError, match="'F' has rank below 2 at batch index 0"):
             fn(rank1, C)
+        # full rank with no smallest singular value apart: the epipoles were arbitrary vectors
+        with pytest.raises(ValueError, match="'F' has equal second and third singular values at batch index 1"):
+            fn(torch.stack([s.F, torch.eye(3, dtype=torch.float64)]), C.expand(2, 9, 9))
+    # an exactly rectified F: the pixel epipoles came out (inf, nan) with NaN covariances
+    rectified = torch.tensor([[0.0, 0, 0], [0, 0, -1], [0, 1, 0]], dtype=torch.float64)
+    with pytest.raises(ValueError, match="epipole of argument 'F' at batch index 1 is at infinity.*epipoles_on_sphere"):
+        epipoles_with_covariance(torch.stack([s.F, rectified]), C.expand(2, 9, 9))
+    assert bool(torch.isfinite(epipoles_on_sphere_with_covariance(rectified[None], C).cov_e1).all())
+    # a full-rank F with a distinct smallest singular value: the least-squares epipoles
+    noisy = s.F + 1e-3 * s.F.abs().max() * torch.randn(3, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    ep = epipoles_with_covariance(noisy[None], C)
+    e1 = torch.linalg.svd(noisy).Vh[-1]
+    torch.testing.assert_close(ep.e1[0], e1[:2] / e1[2], rtol=1e-12, atol=0)
     with pytest.raises(TypeError, match="'cov_F' must have the dtype of 'F' \\(torch.float64\\), got torch.float32"):
         epipoles_with_covariance(s.F[None], C.float())
     with pytest.raises(TypeError, match="'F' must be a float32 or float64 tensor, got torch.int64"):

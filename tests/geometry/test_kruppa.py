@@ -129,8 +129,8 @@ BAD_KRUPPA = {  # name -> (F from the three F's, K, exception, message)
                                                                               dtype=torch.float64)]),
                            ValueError, "argument 'K' is singular at batch index 2"),
     "dtypes differ": (lambda F: F, K800.float(), TypeError, "arguments 'F' .* and 'K' .* must have the same dtype"),
-    "F int": (lambda F: F.int(), K800.int(), TypeError, "argument 'F' must be a floating-point tensor"),
-    "K list": (lambda F: F, K800.tolist(), TypeError, "argument 'K' must be a floating-point tensor, got list"),
+    "F int": (lambda F: F.int(), K800.int(), TypeError, "argument 'F' must be a float32 or float64 tensor"),
+    "K list": (lambda F: F, K800.tolist(), TypeError, "argument 'K' must be a float32 or float64 tensor, got list"),
 }
 
 
@@ -164,7 +164,12 @@ BAD_SELFCAL = {  # name -> (keyword arguments over Fs = three F's, cov_Fs = None
     "cov_Fs float32": (dict(cov_Fs=torch.zeros(1, 3, 9, 9)), TypeError, "arguments 'Fs' .* and 'cov_Fs' .* must have the same dtype"),
     "Fs zero": (dict(Fs=lambda Fs: torch.cat([Fs[:, :2], torch.zeros(1, 1, 3, 3, dtype=torch.float64)], 1)), ValueError,
                 r"argument 'Fs' is zero at batch index \(0, 2\)"),
-    "Fs int": (dict(Fs=lambda Fs: Fs.int()), TypeError, "argument 'Fs' must be a floating-point tensor"),
+    "Fs int": (dict(Fs=lambda Fs: Fs.int()), TypeError, "argument 'Fs' must be a float32 or float64 tensor"),
+    # half precision passed the check and failed in torch's SVD ("not implemented for 'Half'")
+    "Fs float16": (dict(Fs=lambda Fs: Fs.half()), TypeError, "argument 'Fs' must be a float32 or float64 tensor, got torch.float16"),
+    "init bfloat16": (dict(init=K800.bfloat16()), TypeError, "argument 'init' must be a float32 or float64 tensor"),
+    # K came out detached, silently
+    "Fs requires grad": (dict(Fs=lambda Fs: Fs.clone().requires_grad_()), NotImplementedError, "self_calibrate\\(\\): gives no gradients"),
     "init NaN": (dict(init=NAN33), ValueError, "argument 'init' has non-finite values"),
     "init (4, 4)": (dict(init=torch.eye(4, dtype=torch.float64)), ValueError, r"argument 'init' must have shape \(3, 3\) or \(B, 3, 3\)"),
     "init wrong B": (dict(init=torch.eye(3, dtype=torch.float64).expand(2, 3, 3)), ValueError, r"argument 'init' must have shape"),

@@ -129,6 +129,8 @@ def test_checks_still_raise_under_vmap():
         vmap(fundamental_8point)(few, p2)
     with pytest.raises(ValueError, match="argument 'sigma' must be finite and >= 0, got -1.0"):
         vmap(lambda s: fundamental_with_covariance(p1[0], p2[0], sigma=s))(torch.tensor([0.5, -1.0], dtype=torch.float64))
+    with pytest.raises(NotImplementedError, match=r"refine=True does not run under torch.func.vmap"):
+        vmap(lambda a, b: fundamental_with_covariance(a, b, sigma=0.5, refine=True))(p1, p2)
     rank1 = F.clone()
     rank1[1, 0] = torch.outer(F[1, 0, 0], F[1, 0, 1])
     with pytest.raises(ValueError, match=r"argument 'F' has rank below 2 at batch index \(1, 0\)"):

@@ -10,7 +10,16 @@ from typing import Optional, Tuple
 
 import torch
 from torch import Tensor
-from torch._C._functorch import get_unwrapped, is_batchedtensor, is_functorch_wrapped_tensor, maybe_get_bdim, maybe_get_level
+from torch._C._functorch import (
+    TransformType,
+    get_interpreter_stack,
+    get_unwrapped,
+    is_batchedtensor,
+    is_functorch_wrapped_tensor,
+    maybe_get_bdim,
+    maybe_get_level,
+)
+from torch._functorch.pyfunctorch import retrieve_all_functorch_interpreters
 
 
 def values(x: Tensor) -> Tensor:
@@ -42,6 +51,13 @@ def values_of(*tensors: Optional[Tensor]) -> Tuple[Optional[Tensor], ...]:
                 xs[i] = get_unwrapped(x)  # a grad or jvp level: no dim of its own
             elif mapped:
                 xs[i] = x.unsqueeze(0)  # not mapped by this vmap: a size-1 dim
+
+
+def under_vmap() -> bool:
+    """Whether a torch.func.vmap transform is active (outside torch.compile)."""
+    if torch.compiler.is_compiling() or get_interpreter_stack() is None:
+        return False
+    return any(i.key() == TransformType.Vmap for i in retrieve_all_functorch_interpreters())
 
 
 def first_bad(bad: Tensor) -> str:

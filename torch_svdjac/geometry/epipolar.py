@@ -17,7 +17,7 @@ from ..autograd import _plain_eager
 from ..linalg import svd
 from ..uncertainty import _check_int
 from ._checks import check_finite as _check_finite
-from ._checks import check_float, check_nonzero, first_bad, values, values_of
+from ._checks import check_float, check_nonzero, first_bad, under_vmap, values, values_of
 from ._checks import eager_under_compile as _eager_under_compile
 from ._checks import empty as _empty
 
@@ -243,6 +243,12 @@ def fundamental_with_covariance(
                 "fundamental_with_covariance(): refine=True gives no gradients (its F and cov_F are "
                 "computed as constants); use refine=False, or call it under torch.no_grad()"
             )
+        if under_vmap():
+            raise NotImplementedError(
+                "fundamental_with_covariance(): refine=True does not run under torch.func.vmap (its "
+                "Levenberg-Marquardt iteration stops per problem, on data); pass the problems as the batch "
+                "dim B instead, or use refine=False"
+            )
         ws = weights.unbind(0) if weights is not None else [None] * B
         out = [_refined_with_jacobian(p1, p2, w, iterations) for p1, p2, w in zip(points1, points2, ws)]
         F = torch.stack([o[0] for o in out])
@@ -397,7 +403,8 @@ def _check_F(F: Tensor, cov_F: Tensor, op: str, names=("F", "cov_F")) -> None:
 
 
 def _check_rank2(F: Tensor, op: str) -> None:
-    """The epipoles need F's rank-2 part: s_2 well above rounding relative to s_1."""
+    """The epipoles need F's rank-2 part: s_2 well above rounding relative to s_1, and (for an F
+    of full rank, whose epipoles are the least-squares null vectors) s_3 apart from s_2."""
     if F.shape[0] == 0:
         return
     # Pixel-coordinate F has s_2 / s_1 down to ~1e-7 (K's scale: 1/f²), a rank-1 F ~eps: the
@@ -407,10 +414,16 @@ def _check_rank2(F: Tensor, op: str) -> None:
     G = G / G.abs().amax(-1, keepdim=True).clamp_min(torch.finfo(G.dtype).tiny)
     G = G / G.abs().amax(-2, keepdim=True).clamp_min(torch.finfo(G.dtype).tiny)
     S = torch.linalg.svdvals(G)
-    low = ~(S[..., 1] > 16 * torch.finfo(F.dtype).eps * S[..., 0])
+    rounding = 16 * torch.finfo(F.dtype).eps * S[..., 0]
+    low = ~(S[..., 1] > rounding)
     if bool(low.any()):
         raise ValueError(f"{op}(): argument 'F' has rank below 2 at batch index {first_bad(low)} (singular values "
                          f"{[float(x) for x in S[tuple(low.nonzero()[0])]]}): its epipoles are not defined")
+    tied = ~(S[..., 1] - S[..., 2] > rounding)  # e.g. F = I: no null direction stands out
+    if bool(tied.any()):
+        raise ValueError(f"{op}(): argument 'F' has equal second and third singular values at batch index "
+                         f"{first_bad(tied)} (singular values {[float(x) for x in S[tuple(tied.nonzero()[0])]]}, of F "
+                         "with rows and columns scaled): its epipoles are not defined; a fundamental matrix has rank 2")
 
 
 @_eager_under_compile
@@ -438,6 +451,13 @@ def epipoles_with_covariance(F: Tensor, cov_F: Tensor) -> Epipoles:
 
     Fflat = F.flatten(-2)
     e = torch.func.vmap(pixels)(Fflat)
+    at_infinity = ~torch.isfinite(values(e)).all(-1)
+    if bool(at_infinity.any()):
+        raise ValueError(
+            f"epipoles_with_covariance(): an epipole of argument 'F' at batch index {first_bad(at_infinity)} is at "
+            "infinity (third coordinate 0: rectified or sideways motion), where pixel coordinates are undefined; "
+            "use epipoles_on_sphere_with_covariance"
+        )
     J = torch.func.vmap(torch.func.jacrev(pixels))(Fflat)
     cov = J @ cov_F @ J.mT
     return Epipoles(e[:, :2], cov[:, :2, :2], e[:, 2:], cov[:, 2:, 2:])
@@ -445,7 +465,7 @@ def epipoles_with_covariance(F: Tensor, cov_F: Tensor) -> Epipoles:
 
 def _tangent_basis(e: Tensor) -> Tensor:
     """Two orthonormal columns (3, 2) orthogonal to unit e."""
-    Q, _ = torch.linalg.qr(torch.cat([e[:, None], torch.eye(3, dtype=e.dtype)], 1), mode="complete")
+    Q, _ = torch.linalg.qr(torch.cat([e[:, None], torch.eye(3, dtype=e.dtype, device=e.device)], 1), mode="complete")
     return Q[:, 1:3]
 
 

@@ -21,6 +21,7 @@ from torch import Tensor
 from ..linalg import svd
 from ..uncertainty import _check_int
 from ._checks import check_finite as _check_finite
+from ._checks import check_float as _check_float
 from ._checks import check_invertible
 from ._checks import empty as _empty
 from ._checks import check_nonzero as _check_nonzero
@@ -51,15 +52,8 @@ def _plausible(theta: Tensor, aspect: float) -> Tensor:
     """(B,) whether theta = (fx, fy, cx, cy) / width has focal lengths of 0.05–20 image widths and
     the principal point within one image size of the image."""
     f, c = theta[:, :2], theta[:, 2:]
-    lo = torch.tensor([-1.0, -aspect], dtype=theta.dtype)
+    lo = torch.tensor([-1.0, -aspect], dtype=theta.dtype, device=theta.device)
     return ((f > 0.05) & (f < 20)).all(-1) & ((c > lo) & (c < 2 * -lo)).all(-1) & torch.isfinite(theta).all(-1)
-
-
-def _check_float(x, name: str, op: str) -> None:
-    if not isinstance(x, Tensor):
-        raise TypeError(f"{op}(): argument '{name}' must be a floating-point tensor, got {type(x).__name__}")
-    if not x.is_floating_point():
-        raise TypeError(f"{op}(): argument '{name}' must be a floating-point tensor, got {x.dtype}")
 
 
 def kruppa_residuals(F: Tensor, K: Tensor) -> Tensor:
@@ -73,7 +67,7 @@ def kruppa_residuals(F: Tensor, K: Tensor) -> Tensor:
     rounding); evaluate them at a K of pixel coordinates (f ≠ 1 or a principal point off 0).
 
     Raises:
-        TypeError: ``F`` or ``K`` is not a floating-point tensor, or their dtypes differ.
+        TypeError: ``F`` or ``K`` is not a float32 or float64 tensor, or their dtypes differ.
         ValueError: a wrong shape; non-finite entries; an F or K that is zero, or a K that is
             singular (the message names the argument and the batch index).
 
@@ -130,12 +124,14 @@ def self_calibrate(
         iterations: at most this many Levenberg–Marquardt steps (an int >= 0).
 
     Raises:
-        TypeError: a tensor argument that is not a floating-point tensor, ``cov_Fs`` of another
+        TypeError: a tensor argument that is not a float32 or float64 tensor, ``cov_Fs`` of another
             dtype than ``Fs``, ``image_size`` not a pair of numbers, ``iterations`` not an int.
         ValueError: a wrong shape, non-finite ``Fs``, ``cov_Fs`` or ``init``, a zero F, a
             non-positive ``image_size`` or starting focal length, negative ``iterations``,
             residuals that are not finite at the start (a degenerate F), or (float64) Fs whose
             residuals do not determine K at the start (pure translations, a repeated F).
+        NotImplementedError: an input that requires grad while grad mode is on (K is computed
+            as a constant: the iteration runs without autograd).
 
     Example:
         >>> from torch_svdjac.geometry import make_scene
@@ -164,17 +160,23 @@ def self_calibrate(
     if not all(0 < v < math.inf for v in image_size):
         raise ValueError(f"{op}(): argument 'image_size' must be two finite positive numbers, got {image_size!r}")
     iterations = _check_int(iterations, "iterations", op, 0)
+    inputs = [t for t in (Fs, cov_Fs, init) if t is not None]
+    if torch.is_grad_enabled() and any(t.requires_grad for t in inputs):
+        raise NotImplementedError(
+            "self_calibrate(): gives no gradients (its iteration runs without autograd, so K would come out "
+            "as a constant); call it under torch.no_grad(), or on detached Fs"
+        )
     B, P = Fs.shape[:2]
     width, height = image_size
     scale = float(width)
     if init is None:
-        theta = torch.tensor([width, width, width / 2, height / 2], dtype=Fs.dtype).expand(B, 4) / scale
+        theta = torch.tensor([width, width, width / 2, height / 2], dtype=Fs.dtype, device=Fs.device).expand(B, 4) / scale
     else:
         _check_float(init, "init", op)
         if init.shape not in ((3, 3), (B, 3, 3)):
             raise ValueError(f"{op}(): argument 'init' must have shape (3, 3) or (B, 3, 3) = {(B, 3, 3)}, got {tuple(init.shape)}")
         _check_finite(init, "init", op, init.dim() - 2)
-        A0 = init.to(Fs.dtype).expand(B, 3, 3)
+        A0 = init.to(dtype=Fs.dtype, device=Fs.device).expand(B, 3, 3)
         theta = torch.stack([A0[:, 0, 0], A0[:, 1, 1], A0[:, 0, 2], A0[:, 1, 2]], -1) / scale
         if not bool((theta[:, :2] > 0).all()):
             raise ValueError(f"{op}(): argument 'init' must have positive focal lengths K[..., 0, 0] and K[..., 1, 1]")
@@ -193,12 +195,12 @@ def self_calibrate(
 
     batched_r = torch.func.vmap(residuals)
     batched_J = torch.func.vmap(torch.func.jacfwd(residuals))
-    lam = torch.full((B,), 1e-3, dtype=Fs.dtype)
+    lam = torch.full((B,), 1e-3, dtype=Fs.dtype, device=Fs.device)
     first = True
     with torch.no_grad():
         for _ in range(iterations):
             w = (torch.func.vmap(weights)(theta, Fflat, cov_Fs)
-                 if cov_Fs is not None else torch.ones(B, 3 * P, dtype=Fs.dtype))
+                 if cov_Fs is not None else torch.ones(B, 3 * P, dtype=Fs.dtype, device=Fs.device))
             r = batched_r(theta, Fflat) * w
             J_plain = batched_J(theta, Fflat)
             J = J_plain * w.unsqueeze(-1)
