@@ -217,6 +217,28 @@ def test_mahalanobis_and_coverage_check_their_values():
     torch.testing.assert_close(mahalanobis(x, m, torch.diag(torch.tensor([4.0, -1e-20]))), torch.tensor([0.5]))
 
 
+def test_checks_of_a_bug_hunt():
+    """coverage of no samples was NaN, its p error named chi2_radius(); an asymmetric cov was read
+    through one triangle by eigh; integer Jacobians passed; no variables (X = 0) raised a
+    self-contradictory shape error instead of giving Λ_y = 0."""
+    x, m = torch.tensor([[1.0, 0.0]]), torch.zeros(2)
+    with pytest.raises(ValueError, match="coverage\\(\\): argument 'samples' is empty"):
+        coverage(torch.zeros(0, 2), m, torch.eye(2))
+    with pytest.raises(ValueError, match="coverage\\(\\): argument 'p' must lie in \\(0, 1\\), got 1.5"):
+        coverage(x, m, torch.eye(2), p=1.5)
+    upper = torch.tensor([[1.0, 1.0], [0.0, 1.0]])
+    for fn in (mahalanobis, coverage):
+        with pytest.raises(ValueError, match="argument 'cov' is not symmetric"):
+            fn(x, m, upper)
+    # rounding-level asymmetry (J C Jᵀ in float32) is accepted
+    J = torch.randn(5, 3, generator=torch.Generator().manual_seed(0))
+    cov = J @ torch.eye(3) @ J.mT + 1e-3 * torch.eye(5)
+    assert mahalanobis(torch.zeros(1, 5), torch.ones(5), cov).shape == (1,)
+    with pytest.raises(TypeError, match="argument 'jacobian' must be a floating-point tensor, got torch.int64"):
+        propagate_covariance(torch.eye(2, dtype=torch.int64), torch.eye(2, dtype=torch.int64))
+    assert torch.equal(propagate_covariance(torch.zeros(2, 3, 0), torch.zeros(0, 0)), torch.zeros(6, 6))
+
+
 def test_mahalanobis_takes_rounding_level_negative_eigenvalues():
     """Singular covariances carry negative eigenvalues at rounding level: cov_R of the pose (9x9,
     rank 3) at 10-40 eps λ_max, a float32 covariance cast to float64 at ~1e-7 λ_max. A check at

@@ -21,6 +21,9 @@ def _split_jacobian(jacobian: Tensor, n_in: int, batch_dims: int) -> Tensor:
     batch = jacobian.shape[:batch_dims]
     rest = jacobian.shape[batch_dims:]
     size, split = 1, len(rest)
+    if n_in == 0:  # no variables: x_shape runs from the last zero-size dim (Λ_y = 0)
+        zeros = [i for i, d in enumerate(rest) if d == 0]
+        size, split = (0, zeros[-1]) if zeros else (1, split)
     while split > 0 and size < n_in:
         split -= 1
         size *= rest[split]
@@ -64,6 +67,10 @@ def _check_points(x, x_name: str, mean, cov, op: str, batched: bool = False) -> 
     for name, t in ((x_name, x), ("mean", mean), ("cov", cov)):
         if not bool(torch.isfinite(t).all()):
             raise ValueError(f"{op}(): argument '{name}' has non-finite values")
+    # eigh would read one triangle only: an asymmetric cov gave the distances of another matrix
+    asymmetry, size = float((cov - cov.mT).abs().max()), float(cov.abs().max())
+    if asymmetry > math.sqrt(torch.finfo(cov.dtype).eps) * size:
+        raise ValueError(f"{op}(): argument 'cov' is not symmetric (|cov - covᵀ| up to {asymmetry:.3g}, |cov| up to {size:.3g})")
 
 
 def _numerical_rank(evals: Tensor, dtype: torch.dtype) -> int:
@@ -93,6 +100,8 @@ def propagate_covariance(jacobian: Tensor, cov: Tensor, *, batch_dims: int = 0) 
     op = "propagate_covariance"
     _check_tensor(jacobian, "jacobian", op)
     _check_tensor(cov, "cov", op)
+    if not jacobian.is_floating_point():
+        raise TypeError(f"{op}(): argument 'jacobian' must be a floating-point tensor, got {jacobian.dtype}")
     if cov.dtype != jacobian.dtype:
         raise TypeError(f"{op}(): argument 'cov' must have the dtype of 'jacobian' ({jacobian.dtype}), got {cov.dtype}")
     batch_dims = _check_int(batch_dims, "batch_dims", op, 0)
@@ -155,6 +164,13 @@ def covariance_of(
     return y, J @ cov_x @ J.mT
 
 
+def _check_probability(p, op: str) -> None:
+    if isinstance(p, bool) or not isinstance(p, numbers.Real):
+        raise TypeError(f"{op}(): argument 'p' must be a float, got {type(p).__name__}")
+    if not 0.0 < p < 1.0:  # (also NaN)
+        raise ValueError(f"{op}(): argument 'p' must lie in (0, 1), got {p!r}")
+
+
 def chi2_radius(p: float, dof: int) -> float:
     r"""The radius k with P(χ²_dof ≤ k²) = p: a point at Mahalanobis distance ≤ k lies inside the
     p-ellipse (paper §3.2: k = 1.665 for p = 0.75, dof = 2).
@@ -163,10 +179,7 @@ def chi2_radius(p: float, dof: int) -> float:
         >>> round(chi2_radius(0.75, 2), 3)
         1.665
     """
-    if isinstance(p, bool) or not isinstance(p, numbers.Real):
-        raise TypeError(f"chi2_radius(): argument 'p' must be a float, got {type(p).__name__}")
-    if not 0.0 < p < 1.0:  # (also NaN)
-        raise ValueError(f"chi2_radius(): argument 'p' must lie in (0, 1), got {p!r}")
+    _check_probability(p, "chi2_radius")
     if isinstance(dof, numbers.Real) and not isinstance(dof, (bool, numbers.Integral)):
         if not float(dof).is_integer():  # (also inf, NaN)
             raise ValueError(f"chi2_radius(): argument 'dof' must be a positive integer, got {dof!r}")
@@ -211,8 +224,8 @@ def mahalanobis(x: Tensor, mean: Tensor, cov: Tensor, *, rank: Optional[int] = N
 
     Raises:
         TypeError: a non-tensor or non-floating-point argument.
-        ValueError: mismatched shapes, non-finite values, a zero ``cov`` or an indefinite one
-            (an eigenvalue below -1e-4 λ_max), or a
+        ValueError: mismatched shapes, non-finite values, a zero, asymmetric (beyond
+            sqrt(eps) · max |cov|) or indefinite ``cov`` (an eigenvalue below -1e-4 λ_max), or a
             ``rank`` outside [1, D] or above the number of positive eigenvalues.
 
     Example:
@@ -268,5 +281,8 @@ def coverage(samples: Tensor, mean: Tensor, cov: Tensor, p: float = 0.75, *, ran
         True
     """
     _check_points(samples, "samples", mean, cov, "coverage", batched=True)
+    _check_probability(p, "coverage")
+    if samples.shape[0] == 0:
+        raise ValueError("coverage(): argument 'samples' is empty: no fraction to take")
     d, rank = _mahalanobis(samples, mean, cov, rank, "coverage")
     return float((d <= chi2_radius(p, rank)).double().mean())

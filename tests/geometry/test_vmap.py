@@ -19,6 +19,7 @@ from torch_svdjac.geometry import (
     make_scene,
     motion_with_covariance,
     relative_pose,
+    self_calibrate,
 )
 
 S, B, N = 2, 2, 16  # vmap's size, the functions' own batch, correspondences
@@ -129,6 +130,8 @@ def test_checks_still_raise_under_vmap():
         vmap(fundamental_8point)(few, p2)
     with pytest.raises(ValueError, match="argument 'sigma' must be finite and >= 0, got -1.0"):
         vmap(lambda s: fundamental_with_covariance(p1[0], p2[0], sigma=s))(torch.tensor([0.5, -1.0], dtype=torch.float64))
+    with pytest.raises(NotImplementedError, match=r"self_calibrate\(\): does not run under torch.func.vmap"):
+        vmap(lambda f: self_calibrate(f, image_size=(640, 480)))(F[:, None])
     with pytest.raises(NotImplementedError, match=r"refine=True does not run under torch.func.vmap"):
         vmap(lambda a, b: fundamental_with_covariance(a, b, sigma=0.5, refine=True))(p1, p2)
     rank1 = F.clone()

@@ -26,6 +26,7 @@ from ._checks import check_invertible
 from ._checks import empty as _empty
 from ._checks import check_nonzero as _check_nonzero
 from ._checks import first_bad as _first_bad
+from ._checks import under_vmap
 
 __all__ = ["kruppa_residuals", "self_calibrate"]
 
@@ -131,7 +132,7 @@ def self_calibrate(
             residuals that are not finite at the start (a degenerate F), or (float64) Fs whose
             residuals do not determine K at the start (pure translations, a repeated F).
         NotImplementedError: an input that requires grad while grad mode is on (K is computed
-            as a constant: the iteration runs without autograd).
+            as a constant: the iteration runs without autograd), or a call under torch.func.vmap.
 
     Example:
         >>> from torch_svdjac.geometry import make_scene
@@ -141,6 +142,11 @@ def self_calibrate(
         [800.0, 800.0, 320.0, 240.0]
     """
     op = "self_calibrate"
+    if under_vmap():
+        raise NotImplementedError(
+            "self_calibrate(): does not run under torch.func.vmap (its Levenberg-Marquardt iteration stops on "
+            "data); pass the problems as the batch dim B instead"
+        )
     _check_float(Fs, "Fs", op)
     if Fs.dim() != 4 or Fs.shape[-2:] != (3, 3) or Fs.shape[1] < 2:
         raise ValueError(f"self_calibrate(): argument 'Fs' must have shape (B, P, 3, 3) with P >= 2, got {tuple(Fs.shape)}")
