@@ -166,6 +166,7 @@ def test_tiny_scales_keep_relative_accuracy(dtype, t):
     Ag = A.clone().requires_grad_()
     U, S, Vh = torch_svdjac.svd(Ag, degenerate_tol=0.0)
     grads = [torch.autograd.grad(S[k], Ag, retain_graph=True)[0] for k in range(3)]
+    S = S.detach()
     with mpmath.workdps(60 + round(-math.log10(t))):  # mpmath's own tolerance is relative to its precision
         Um, Sm, Vm = mpmath.svd_r(mpmath.matrix(A.double().tolist()))
         exact_S = [float(Sm[k]) for k in range(3)]
@@ -182,7 +183,20 @@ def test_tiny_diagonal_entry_keeps_its_sign(dtype, s):
     was (1, 0) and u_2 an arbitrary completion, dS_2/dA[1, 1] = +1 instead of -1."""
     A = torch.diag(torch.tensor([1.0, -s], dtype=torch.float64)).to(dtype).requires_grad_()
     U, S, Vh = torch_svdjac.svd(A, degenerate_tol=0.0)
-    assert float(S[1]) == float(torch.tensor(s, dtype=dtype))
+    assert S[1].item() == torch.tensor(s, dtype=dtype).item()
     (g,) = torch.autograd.grad(S[1], A)
     assert g.tolist() == [[0.0, 0.0], [0.0, -1.0]]
     torch.testing.assert_close((U * S) @ Vh, A.detach(), atol=0, rtol=0)
+
+
+@pytest.mark.parametrize("dtype, e", [(torch.float32, 1e-30), (torch.float64, 1e-160), (torch.float64, 1e-300)])
+def test_tiny_columns_beside_a_large_one(dtype, e):
+    """Columns of size e next to one of size 1, not orthogonal to it: the pairs (1, e) and (e, e)
+    both leave the squared test's range; all three singular values (1, ~e, ~e) are relatively
+    accurate, against mpmath."""
+    A = torch.tensor([[1.0, e, 0.3], [0.0, e, 0.2 * e], [0.0, 0.5 * e, e]], dtype=torch.float64).to(dtype)
+    S = torch_svdjac.svd(A).S
+    with mpmath.workdps(400):
+        exact = mpmath.svd_r(mpmath.matrix(A.double().tolist()), compute_uv=False)
+    for k in range(3):
+        assert abs(S[k].item() - float(exact[k])) <= 4 * torch.finfo(dtype).eps * float(exact[k]), k
