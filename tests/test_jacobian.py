@@ -90,14 +90,16 @@ def test_opcheck(gen):
 @pytest.mark.parametrize("shape", [(32, 32), (40, 13), (13, 40), (3, 12, 9), (1, 20, 20)])
 def test_fused_op_equals_svd_then_jacobian(gen, threads, shape):
     """svd_with_jacobian (one matrix with enough k's: LAPACK on one thread while the others
-    pre-write the first blocks of theirs) returns exactly svd followed by svd_jacobian: the
-    pre-written zeros are all overwritten."""
+    pre-write the first blocks of theirs) returns svd followed by svd_jacobian: the Jacobian of
+    its own factors exactly (the pre-written zeros are all overwritten), and the factors of svd
+    to rounding (its LAPACK call runs on one thread, a lone svd call may use MKL's threads)."""
     torch.set_num_threads(threads)
     A = torch.randn(shape, generator=gen, dtype=torch.float64)
     fused = torch.ops.svdjac.svd_with_jacobian(A, None)
-    U, S, Vh = torch.ops.svdjac.svd(A, False)
-    for a, b in zip(fused, (U, S, Vh, *torch.ops.svdjac.svd_jacobian(U, S, Vh, None))):
+    for a, b in zip(fused[3:], torch.ops.svdjac.svd_jacobian(*fused[:3], None)):
         assert a.shape == b.shape and torch.equal(a, b)
+    for a, b in zip(fused[:3], torch.ops.svdjac.svd(A, False)):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
 
 
 def test_every_entry_is_written(kernel_path):
