@@ -104,7 +104,8 @@ def svd(A: Tensor, full_matrices: bool = False, *, degenerate_tol: Optional[floa
     coincide, the derivatives here are the minimum-norm solution of the paper's 2×2 systems
     (Papadopoulo & Lourakis 2000, Eq. 8; DESIGN.md D2–D6):
 
-    * exact whenever the singular values are distinct (to first and second order);
+    * exact whenever the singular values are distinct, and non-zero for a non-square ``A``
+      (to first and second order);
     * at repeated singular values, exact for every loss invariant to rotations inside each
       repeated cluster — functions of ``S``, subspace projectors such as ``U[:, :2] @ U[:, :2].T``,
       null vectors up to sign, and ``R = U W Vh`` from an essential matrix; and at zero
@@ -162,8 +163,11 @@ def svd(A: Tensor, full_matrices: bool = False, *, degenerate_tol: Optional[floa
 
 
 def svdvals(A: Tensor, *, degenerate_tol: Optional[float] = None) -> Tensor:
-    r"""Singular values ``(*, K)`` of ``A (*, M, N)``, sorted descending, differentiable
-    everywhere (``dS_k = u_kᵀ dA v_k``, paper Eq. 7). See :func:`svd` for the arguments.
+    r"""Singular values ``(*, K)`` of ``A (*, M, N)``, sorted descending, with finite derivatives
+    everywhere (``dS_k = u_kᵀ dA v_k``, paper Eq. 7): exact for functions of ``S`` symmetric inside
+    each repeated cluster and even in a zero ``s_k`` (e.g. ``S.pow(2).sum()``); where a single
+    ``s_k`` is repeated or zero it has a kink, and its derivative is one finite choice. See
+    :func:`svd` for the arguments.
 
     Example:
         >>> import torch, torch_svdjac

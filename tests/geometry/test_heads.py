@@ -107,6 +107,21 @@ def test_heads_inside_torch_compile(data, make_head):
         torch.testing.assert_close(o, r, rtol=1e-10, atol=1e-12)
 
 
+def test_covariance_functions_compiled_directly(data):
+    """torch.compile of a covariance function itself (not of a caller) unwrapped its
+    torch.compiler.disable and traced it: Dynamo's internal "vmap over ApplyTemplate" error."""
+    import torch_svdjac.geometry as G
+
+    s, noisy1, _ = data
+    p1, p2 = noisy1[None], s.points2[None]
+    F, cov_F = torch.compile(G.fundamental_with_covariance, backend="eager")(p1, p2, sigma=0.5)
+    F0, cov_F0 = G.fundamental_with_covariance(p1, p2, sigma=0.5)
+    assert torch.equal(F, F0) and torch.equal(cov_F, cov_F0)
+    ep = torch.compile(G.epipoles_with_covariance, backend="aot_eager")(F0, cov_F0)
+    for a, b in zip(ep, G.epipoles_with_covariance(F0, cov_F0)):
+        assert torch.equal(a, b)
+
+
 def test_head_constructors_check_their_arguments():
     """K1/K2 were taken unchecked (None: AttributeError on .clone; a 4x4 K failed only in
     forward), and EpipoleCovarianceHead's sigma error named FundamentalCovarianceHead."""

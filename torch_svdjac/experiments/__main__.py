@@ -1,12 +1,12 @@
-"""``python -m torch_svdjac.experiments [epipoles|motion|selfcalib|realpair|all] [--quick] [--trials N] [--out DIR] [--seed S]``
+"""``python -m torch_svdjac.experiments [epipoles|motion|selfcalib|realpair|all] [--quick] [--trials N] [--sigmas S,...] [--out DIR] [--seed S] [--no-progress]``
 
 Reproduces the paper's experiments and writes CSV files, PNG figures and ``report.md`` to
-``--out``. ``--quick`` runs reduced settings in a few minutes on two cores; the default uses the
+``--out``. ``--quick`` runs reduced settings in under a minute on two cores; the default uses the
 paper's: ``epipoles`` (§3.2, Figs. 3–4) and ``motion`` (§3.3) at σ = 0.1 … 2.0 px in steps of
 0.1 with 1000 trials, ``selfcalib`` (§3.1, Figs. 1–2) at σ = 0 … 4 px in steps of 0.1 with 100
 trials; ``realpair`` runs on scikit-image's stereo_motorcycle pair (σ estimated from the
-matches, ``--trials`` bootstrap resamples). ``--sigmas`` and ``--trials`` override every
-experiment's settings.
+matches, ``--trials`` bootstrap resamples). ``--trials`` overrides every experiment's
+settings, ``--sigmas`` those of the synthetic ones (realpair estimates its noise).
 """
 from __future__ import annotations
 
@@ -65,7 +65,7 @@ def main(argv=None) -> int:
         prog="svdjac-experiments",
         description="Reproduce the paper's experiments: CSV files, PNG figures and report.md in --out.")
     parser.add_argument("experiment", nargs="?", default="all", choices=[*EXPERIMENTS, "all"])
-    parser.add_argument("--quick", action="store_true", help="reduced settings (minutes)")
+    parser.add_argument("--quick", action="store_true", help="reduced settings (under a minute)")
     parser.add_argument("--trials", type=int, help="Monte-Carlo trials per noise level")
     lo, hi = SIGMA_RANGE
     parser.add_argument(
@@ -73,7 +73,7 @@ def main(argv=None) -> int:
         help=f"comma-separated noise levels in pixels (overrides the mode's), each between {lo:g} and {hi:g} "
              f"(beyond {hi:g} px, a sixth of the 640-pixel image width, the correspondences carry no geometry; "
              f"below {lo:g} px the noise nears float64 rounding, and far below the covariances underflow), "
-             "or 0 (noise-free: selfcalib and realpair only)")
+             "or 0 (noise-free: selfcalib only; realpair ignores --sigmas)")
     parser.add_argument("--out", type=_out_dir, default="svdjac-out", help="output folder (not an existing file)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-progress", action="store_true")

@@ -6,6 +6,7 @@ torch's own linalg checks do). A batch index then starts with the dims of the en
 """
 from __future__ import annotations
 
+import functools
 from typing import Optional, Tuple
 
 import torch
@@ -123,5 +124,14 @@ def eager_under_compile(fn):
     """Runs ``fn`` eagerly inside ``torch.compile`` (a graph break; ``fullgraph=True`` refuses it).
     For the functions that take covariances by ``vmap(jacrev(...))`` through the SVD: Dynamo
     replaces an autograd.Function with its own template, which has no vmap rule, and then
-    fails with an internal error instead of falling back (measured with torch 2.15)."""
-    return torch.compiler.disable(fn)
+    fails with an internal error instead of falling back (measured with torch 2.15).
+
+    The disabled function sits inside a plain wrapper: ``torch.compile(fn)`` of a disabled
+    function itself unwraps it and traces the original, which failed the same way."""
+    eager = torch.compiler.disable(fn)
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        return eager(*args, **kwargs)
+
+    return wrapper
