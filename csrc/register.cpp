@@ -1,6 +1,7 @@
 // Operator registration (TORCH_LIBRARY) and the stub Python module _C whose
 // import loads this library.
 #include <Python.h>
+#include <torch/csrc/autograd/autograd_not_implemented_fallback.h>
 #include <torch/library.h>
 
 #include "common.h"
@@ -45,4 +46,13 @@ TORCH_LIBRARY_IMPL(svdjac, CPU, m) {
   m.impl("svd_jvp", &svdjac::svd_jvp);
   m.impl("svd_jacobian", &svdjac::svd_jacobian);
   m.impl("svd_with_jacobian", &svdjac::svd_with_jacobian);
+}
+
+// The operators have no derivatives of their own (torch_svdjac.svd and svd_jacobian carry them,
+// and svd_differentiable's is registered from Python): backward through a direct call on a
+// tensor that requires grad raises, instead of leaving the gradients None. The fallback is C++,
+// so calls without grad cost nothing extra (a Python autograd kernel had added ~5 us per call).
+TORCH_LIBRARY_IMPL(svdjac, Autograd, m) {
+  for (const char* op : {"svd", "svd_backward", "svd_jvp", "svd_jacobian", "svd_with_jacobian"})
+    m.impl(op, torch::autograd::autogradNotImplementedFallback());
 }

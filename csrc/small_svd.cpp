@@ -6,7 +6,7 @@
 // their relative accuracy, and the relative orthogonality test makes U orthogonal to ~eps even
 // for tiny columns. A is scaled by a power of two so that its largest entry lies in [0.5, 1):
 // no squared entry overflows, and scaling back is exact. The rotations run in double for
-// float32 input too (at no cost here: W lanes of doubles are one AVX-512 vector), so that float32
+// float32 input too (measured no slower than float32 arithmetic here), so that float32
 // columns down to the smallest subnormal keep their squares, dot products and norms in range.
 #include <algorithm>
 #include <atomic>
@@ -76,6 +76,7 @@ struct Lanes {
   T g[kSmallMax][kSmallMax][W];  // g[k][i][w]: column k of G of lane w
   T v[kSmallMax][kSmallMax][W];  // v[k][j][w]: column k of V of lane w
   int exponent[W];
+  int active;  // lanes [0, active) hold matrices, the rest zeros
 };
 
 // Loads up to W matrices (the rest of the lanes are zero) as G = A 2^-e, V = I. Entry (r, c)
@@ -103,6 +104,7 @@ bool load(Lanes& x, const In* a, int64_t bs, int64_t rs, int64_t cs, int n, int 
           x.g[k][i][w] = direct ? x.g[k][i][w] * scale : std::ldexp(x.g[k][i][w], -e);
     }
     x.exponent[w] = e;
+    x.active = n;
     for (int k = 0; k < N; ++k)
       for (int j = 0; j < N; ++j) x.v[k][j][w] = j == k ? T(1) : T(0);
   }
@@ -117,22 +119,30 @@ double power_of_two_scale(double m) {
   return std::ldexp(1.0, std::min(-e, std::numeric_limits<double>::max_exponent - 2));
 }
 
-// alpha = |g_p|^2, beta = |g_q|^2 and gamma = g_p . g_q of lane w, computed on the pair scaled
-// by a power of two that brings its largest entry to [0.5, 1), for pairs whose unscaled sums
-// underflow (the squares of columns under ~1e-154, float64). Left alone for a zero pair.
-__attribute__((noinline)) void scaled_pair_sums(const Lanes& x, int p, int q, int w, int M, double& alpha,
-                                                double& beta, double& gamma) {
-  double m = 0.0;
-  for (int i = 0; i < M; ++i) m = std::max({m, std::abs(x.g[p][i][w]), std::abs(x.g[q][i][w])});
-  if (!(m > 0.0)) return;
-  const double scale = power_of_two_scale(m);
-  alpha = beta = gamma = 0.0;
+// The rotation test and zeta = (beta - alpha) / (2 gamma) of pair (p, q) of lane w, for a pair
+// whose squared sums leave the normal range (the squares of columns under ~1e-154, float64):
+// each column is scaled by its own power of two, so that the cosine test is exact to rounding
+// however far apart the columns' sizes are. A zeta that overflows (columns ~1e300 apart) means
+// a rotation below rounding (t = 0).
+__attribute__((noinline)) bool tiny_pair(const Lanes& x, int p, int q, int w, int M, double tol, double& zeta) {
+  double mp = 0.0, mq = 0.0;
   for (int i = 0; i < M; ++i) {
-    const double a = x.g[p][i][w] * scale, b = x.g[q][i][w] * scale;
-    alpha += a * a;
-    beta += b * b;
-    gamma += a * b;
+    mp = std::max(mp, std::abs(x.g[p][i][w]));
+    mq = std::max(mq, std::abs(x.g[q][i][w]));
   }
+  if (!(mp > 0.0 && mq > 0.0)) return false;  // a zero column is orthogonal to the other
+  const double sp = power_of_two_scale(mp), sq = power_of_two_scale(mq);
+  double a = 0.0, b = 0.0, g = 0.0;
+  for (int i = 0; i < M; ++i) {
+    const double u = x.g[p][i][w] * sp, v = x.g[q][i][w] * sq;
+    a += u * u;
+    b += v * v;
+    g += u * v;
+  }
+  if (!(std::abs(g) > tol * std::sqrt(a) * std::sqrt(b))) return false;
+  const double rho = sq / sp;  // alpha = a / sp^2, beta = b / sq^2, gamma = g / (sp sq)
+  zeta = (b / rho - a * rho) / (2.0 * g);
+  return true;
 }
 
 // Cyclic one-sided Jacobi on all lanes until every pair of every lane is orthogonal to
@@ -148,9 +158,8 @@ SVDJAC_HOT void rotate_until_orthogonal(Lanes& x, int M, int N) {
   const T tol = T(M) * T(std::numeric_limits<In>::epsilon());
   // The test is squared, gamma^2 > tol^2 alpha beta, which is exact to rounding while tol^2 alpha
   // beta is a normal number with room for rounding. Below that (columns under ~1e-65 of the
-  // largest entry, in float64) the pair's sums are recomputed on the pair scaled by a power of
-  // two (scaled_pair_sums; the rotation depends only on their ratios), and where they are still
-  // that small (one column tiny beside a large one) the test is taken unsquared.
+  // largest entry, in float64) tiny_pair() decides on the columns scaled apart. Padding lanes
+  // (zeros) skip it.
   const T safe = std::numeric_limits<T>::min() / (std::numeric_limits<T>::epsilon() * tol * tol);
   for (int sweep = 0; sweep < 40; ++sweep) {
     int rotations = 0;
@@ -166,15 +175,20 @@ SVDJAC_HOT void rotate_until_orthogonal(Lanes& x, int M, int N) {
             beta += x.g[q][i][w] * x.g[q][i][w];
             gamma += x.g[p][i][w] * x.g[q][i][w];
           }
-          if (!(alpha * beta >= safe)) scaled_pair_sums(x, p, q, w, M, alpha, beta, gamma);
-          const bool rotate = alpha * beta >= safe ? gamma * gamma > tol * tol * alpha * beta
-                                                   : std::abs(gamma) > tol * std::sqrt(alpha) * std::sqrt(beta);
-          rotations += rotate;
-          const T zeta = (beta - alpha) / (T(2) * (rotate ? gamma : T(1)));
+          bool rotate;
+          T zeta;
+          if (alpha * beta >= safe) {
+            rotate = gamma * gamma > tol * tol * alpha * beta;
+            zeta = (beta - alpha) / (T(2) * (rotate ? gamma : T(1)));
+          } else {
+            zeta = T(0);
+            rotate = w < x.active && tiny_pair(x, p, q, w, M, tol, zeta);
+          }
           const T t = std::abs(zeta) < T(1) / std::numeric_limits<T>::epsilon()
                           ? std::copysign(T(1), zeta) / (std::abs(zeta) + std::sqrt(T(1) + zeta * zeta))
                           : T(0.5) / zeta;
           const T tr = rotate ? t : T(0);
+          rotations += tr != T(0);
           c[w] = T(1) / std::sqrt(T(1) + tr * tr);
           s[w] = c[w] * tr;
         }

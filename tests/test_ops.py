@@ -262,20 +262,14 @@ class TestOperatorChecks:
 
 
 def test_raw_operators_under_autograd(gen):
-    """Called directly on a tensor that requires grad, the svd operator recorded nothing (backward
-    left A.grad None with only torch's deprecation warning): it carries the reverse mode of
-    torch_svdjac.svd (default tolerance). The derivative operators have none, and backward
-    through them raises instead of leaving gradients None."""
+    """Called directly on a tensor that requires grad, the operators recorded nothing: backward
+    left the gradients None with only torch's deprecation warning. They have no derivatives of
+    their own (torch_svdjac.svd and svd_jacobian carry them): backward through them raises."""
     A = torch.randn(4, 3, generator=gen, dtype=torch.float64, requires_grad=True)
-    for full in (False, True):
-        U, S, Vh = ops.svd(A, full)
-        cot = cotangents(gen, U, S, Vh)
-        (g,) = torch.autograd.grad((U, S, Vh), A, cot)
-        (expected,) = torch.autograd.grad(tuple(torch_svdjac.svd(A, full_matrices=full)), A, cot)
-        torch.testing.assert_close(g, expected, atol=1e-14, rtol=0)
     U, S, Vh = (t.detach() for t in ops.svd(A, False))
     Ur = U.clone().requires_grad_()
     calls = {
+        "svd": lambda: ops.svd(A, False)[1],
         "svd_backward": lambda: ops.svd_backward(None, S, None, Ur, S, Vh, False, None),
         "svd_jvp": lambda: ops.svd_jvp(A, U, S, Vh, False, None)[0],
         "svd_jacobian": lambda: ops.svd_jacobian(Ur, S, Vh, None)[0],
@@ -284,8 +278,10 @@ def test_raw_operators_under_autograd(gen):
     for name, call in calls.items():
         out = call()
         assert out.requires_grad
-        with pytest.raises(NotImplementedError, match=rf"svdjac::{name} has no derivative of its own"):
+        with pytest.raises(RuntimeError, match=rf"derivative for svdjac::{name} is not implemented"):
             out.sum().backward()
+    with torch.no_grad():  # and without grad they just run
+        assert not ops.svd(A, False)[0].requires_grad
 
 
 def test_set_path_refuses_unknown_paths():

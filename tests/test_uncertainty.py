@@ -230,10 +230,16 @@ def test_checks_of_a_bug_hunt():
     for fn in (mahalanobis, coverage):
         with pytest.raises(ValueError, match="argument 'cov' is not symmetric"):
             fn(x, m, upper)
-    # rounding-level asymmetry (J C Jᵀ in float32) is accepted
-    J = torch.randn(5, 3, generator=torch.Generator().manual_seed(0))
-    cov = J @ torch.eye(3) @ J.mT + 1e-3 * torch.eye(5)
-    assert mahalanobis(torch.zeros(1, 5), torch.ones(5), cov).shape == (1,)
+    # rounding-level asymmetry (J C Jᵀ in float32, also cast to float64) is accepted, symmetrised
+    g = torch.Generator().manual_seed(0)
+    for seed in range(20):
+        J = torch.randn(5, 3, generator=g)
+        cov = J @ torch.diag(torch.rand(3, generator=g) + 0.1) @ J.mT + 1e-3 * torch.eye(5)
+        exact = mahalanobis(torch.zeros(1, 5, dtype=torch.float64), torch.ones(5, dtype=torch.float64),
+                            0.5 * (cov.double() + cov.double().mT))
+        for c in (cov, cov.double()):
+            d = mahalanobis(torch.zeros(1, 5, dtype=c.dtype), torch.ones(5, dtype=c.dtype), c)
+            torch.testing.assert_close(d.double(), exact, rtol=1e-3, atol=0)
     with pytest.raises(TypeError, match="argument 'jacobian' must be a floating-point tensor, got torch.int64"):
         propagate_covariance(torch.eye(2, dtype=torch.int64), torch.eye(2, dtype=torch.int64))
     assert torch.equal(propagate_covariance(torch.zeros(2, 3, 0), torch.zeros(0, 0)), torch.zeros(6, 6))

@@ -222,42 +222,6 @@ torch.library.register_autograd(
 )
 
 
-def _svd_op_setup_context(ctx, inputs, output):
-    _, ctx.full_matrices = inputs
-    ctx.save_for_backward(*output)
-
-
-def _svd_op_backward(ctx, gU, gS, gVh):
-    U, S, Vh = ctx.saved_tensors
-    return _backward(gU, gS, gVh, U, S, Vh, ctx.full_matrices, None), None
-
-
-# The plain operator is differentiable too (default tolerance): called directly on a tensor
-# that requires grad, it had recorded nothing, and backward left A.grad None with only torch's
-# deprecation warning.
-torch.library.register_autograd("svdjac::svd", _svd_op_backward, setup_context=_svd_op_setup_context)
-
-
-def _not_differentiable(op: str, instead: str):
-    def backward(ctx, *grads):
-        raise NotImplementedError(
-            f"svdjac::{op} has no derivative of its own (backward through it would leave the "
-            f"gradients None); differentiate {instead} instead"
-        )
-
-    return backward
-
-
-# The derivative operators: backward through them raises instead of leaving gradients None.
-for _op, _instead in [
-    ("svd_backward", "the loss through torch_svdjac.svd (double backward runs there)"),
-    ("svd_jvp", "the outputs of torch_svdjac.svd under torch.func.jvp"),
-    ("svd_jacobian", "torch_svdjac.svd_jacobian on a tensor that requires grad"),
-    ("svd_with_jacobian", "torch_svdjac.svd_jacobian on a tensor that requires grad"),
-]:
-    torch.library.register_autograd(f"svdjac::{_op}", _not_differentiable(_op, _instead))
-
-
 class SVDFunctionCompiled(torch.autograd.Function):
     """Backward-only twin of :class:`SVDFunction`, used under ``torch.compile``.
 

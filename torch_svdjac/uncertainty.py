@@ -67,9 +67,11 @@ def _check_points(x, x_name: str, mean, cov, op: str, batched: bool = False) -> 
     for name, t in ((x_name, x), ("mean", mean), ("cov", cov)):
         if not bool(torch.isfinite(t).all()):
             raise ValueError(f"{op}(): argument '{name}' has non-finite values")
-    # eigh would read one triangle only: an asymmetric cov gave the distances of another matrix
+    # eigh would read one triangle only: an asymmetric cov gave the distances of another matrix.
+    # Rounding-level asymmetry (J C Jᵀ in float32, also cast to float64: ~1e-7) is symmetrised
+    # in _mahalanobis; clearly asymmetric input is refused.
     asymmetry, size = float((cov - cov.mT).abs().max()), float(cov.abs().max())
-    if asymmetry > math.sqrt(torch.finfo(cov.dtype).eps) * size:
+    if asymmetry > 1e-4 * size:
         raise ValueError(f"{op}(): argument 'cov' is not symmetric (|cov - covᵀ| up to {asymmetry:.3g}, |cov| up to {size:.3g})")
 
 
@@ -225,7 +227,7 @@ def mahalanobis(x: Tensor, mean: Tensor, cov: Tensor, *, rank: Optional[int] = N
     Raises:
         TypeError: a non-tensor or non-floating-point argument.
         ValueError: mismatched shapes, non-finite values, a zero, asymmetric (beyond
-            sqrt(eps) · max |cov|) or indefinite ``cov`` (an eigenvalue below -1e-4 λ_max), or a
+            1e-4 · max |cov|; below, it is symmetrised) or indefinite ``cov`` (an eigenvalue below -1e-4 λ_max), or a
             ``rank`` outside [1, D] or above the number of positive eigenvalues.
 
     Example:
@@ -241,7 +243,8 @@ def _mahalanobis(x: Tensor, mean: Tensor, cov: Tensor, rank: Optional[int], op: 
     """mahalanobis() after its checks, and the rank it used (one eigendecomposition)."""
     # in float64 whatever the dtype: float32 covariances with gauges (cov_F) have eigenvalues
     # far below float32's resolution of the largest one
-    evals, evecs = torch.linalg.eigh(cov.to(torch.float64))  # ascending
+    cov64 = cov.to(torch.float64)
+    evals, evecs = torch.linalg.eigh(0.5 * (cov64 + cov64.mT))  # ascending
     scale = float(evals.abs().max())
     if not scale > 0:
         raise ValueError(f"{op}(): argument 'cov' is zero: no ellipse")

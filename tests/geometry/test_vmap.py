@@ -183,3 +183,18 @@ def test_nested_vmap_checks_every_pair():
         fundamental_8point(p1[0], p2[1])
     with pytest.raises(ValueError, match=r"degenerate at batch index \(0, 1, 0\)"):
         vmap(vmap(fundamental_8point, in_dims=(None, 0)), in_dims=(0, None))(p1, p2)
+
+
+def test_iterations_run_under_vmap_on_unmapped_inputs():
+    """The refusals of refine=True and self_calibrate under vmap apply to mapped inputs only:
+    with the points or Fs captured unmapped (vmap over something else) they run, as before."""
+    p1, p2, _ = problems()
+    F, _, _, _, _ = fundamentals()
+    scales = torch.tensor([1.0, 2.0], dtype=torch.float64)
+    a, b = p1[0], p2[0]
+    refined = vmap(lambda c: c * fundamental_with_covariance(a, b, sigma=0.5, refine=True, iterations=2)[0])(scales)
+    direct = fundamental_with_covariance(a, b, sigma=0.5, refine=True, iterations=2)[0]
+    torch.testing.assert_close(refined, scales[:, None, None, None] * direct, rtol=1e-12, atol=0)
+    Fs = F[:1]  # (1, B, 3, 3): one problem of B = 2 displacements
+    K = vmap(lambda c: c * self_calibrate(Fs, image_size=(640, 480), iterations=2))(scales)
+    torch.testing.assert_close(K, scales[:, None, None, None] * self_calibrate(Fs, image_size=(640, 480), iterations=2))

@@ -12,15 +12,12 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor
 from torch._C._functorch import (
-    TransformType,
-    get_interpreter_stack,
     get_unwrapped,
     is_batchedtensor,
     is_functorch_wrapped_tensor,
     maybe_get_bdim,
     maybe_get_level,
 )
-from torch._functorch.pyfunctorch import retrieve_all_functorch_interpreters
 
 
 def values(x: Tensor) -> Tensor:
@@ -54,11 +51,17 @@ def values_of(*tensors: Optional[Tensor]) -> Tuple[Optional[Tensor], ...]:
                 xs[i] = x.unsqueeze(0)  # not mapped by this vmap: a size-1 dim
 
 
-def under_vmap() -> bool:
-    """Whether a torch.func.vmap transform is active (outside torch.compile)."""
-    if torch.compiler.is_compiling() or get_interpreter_stack() is None:
+def mapped_by_vmap(*tensors: Optional[Tensor]) -> bool:
+    """Whether a torch.func.vmap maps any of the tensors (outside torch.compile): a function
+    that cannot run per vmap element may still take tensors a vmap captured unmapped."""
+    if torch.compiler.is_compiling():
         return False
-    return any(i.key() == TransformType.Vmap for i in retrieve_all_functorch_interpreters())
+    for x in tensors:
+        while isinstance(x, Tensor) and is_functorch_wrapped_tensor(x):
+            if is_batchedtensor(x):
+                return True
+            x = get_unwrapped(x)
+    return False
 
 
 def first_bad(bad: Tensor) -> str:

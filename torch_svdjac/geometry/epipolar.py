@@ -17,7 +17,7 @@ from ..autograd import _plain_eager
 from ..linalg import svd
 from ..uncertainty import _check_int
 from ._checks import check_finite as _check_finite
-from ._checks import check_float, check_nonzero, first_bad, under_vmap, values, values_of
+from ._checks import check_float, check_nonzero, first_bad, mapped_by_vmap, values, values_of
 from ._checks import eager_under_compile as _eager_under_compile
 from ._checks import empty as _empty
 
@@ -243,7 +243,7 @@ def fundamental_with_covariance(
                 "fundamental_with_covariance(): refine=True gives no gradients (its F and cov_F are "
                 "computed as constants); use refine=False, or call it under torch.no_grad()"
             )
-        if under_vmap():
+        if mapped_by_vmap(points1, points2, weights):
             raise NotImplementedError(
                 "fundamental_with_covariance(): refine=True does not run under torch.func.vmap (its "
                 "Levenberg-Marquardt iteration stops per problem, on data); pass the problems as the batch "

@@ -26,7 +26,7 @@ from ._checks import check_invertible
 from ._checks import empty as _empty
 from ._checks import check_nonzero as _check_nonzero
 from ._checks import first_bad as _first_bad
-from ._checks import under_vmap
+from ._checks import mapped_by_vmap
 
 __all__ = ["kruppa_residuals", "self_calibrate"]
 
@@ -142,7 +142,7 @@ def self_calibrate(
         [800.0, 800.0, 320.0, 240.0]
     """
     op = "self_calibrate"
-    if under_vmap():
+    if mapped_by_vmap(Fs, cov_Fs, init):
         raise NotImplementedError(
             "self_calibrate(): does not run under torch.func.vmap (its Levenberg-Marquardt iteration stops on "
             "data); pass the problems as the batch dim B instead"
