@@ -152,3 +152,11 @@ def test_rotation_gradient_float32_batched(gen):
     R = torch.stack([rotation_from_essential(U[i], Vh[i]) for i in range(16)])
     R.sum().backward()
     assert bool(torch.isfinite(E.grad).all())
+    # each entry's gradient is that of the same matrix alone (which test_essential_float32
+    # checks against aligned finite differences), not merely finite
+    for i in range(16):
+        Ei = E[i].detach().clone().requires_grad_()
+        Ui, _, Vhi = torch_svdjac.svd(Ei)
+        rotation_from_essential(Ui, Vhi).sum().backward()
+        torch.testing.assert_close(E.grad[i], Ei.grad, rtol=0, atol=1e-5)
+    assert float(E.grad.abs().max()) > 0.1

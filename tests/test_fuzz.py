@@ -1,13 +1,13 @@
 """Property-based (hypothesis) tests of torch_svdjac.svd over shapes, dtypes and spectra.
 
-Every example draws a shape (M, N in 0..8, 0-2 batch dims of size 0..3), a dtype (float32 /
+Every example draws a shape (M, N in 1..8, 0-2 batch dims of size 1..3), a dtype (float32 /
 float64) and a spectrum kind, then builds each matrix of the batch from a torch generator
 seeded by a drawn integer, so every failure is reproducible from hypothesis' printed example:
 
 * constructed spectra A = Q1 diag(s) Q2ᵀ with random orthogonal Q1, Q2: ``distinct``
   (log-uniform, unconstrained), ``separated`` (every gap and s_min ≥ s_max / (2K)),
-  ``close_pair`` (separated but for one pair split by 1e-2 … 1e-8 relative: just above or
-  below the degeneracy tolerance),
+  ``close_pair`` (separated but for one pair split by 1e-2 … 1e-8 relative: in float32 just
+  above or below the degeneracy tolerance, in float64 well above it),
   ``clusters`` (exactly repeated values, optionally a zero cluster), ``zeros`` (trailing exact
   zeros, up to the zero matrix), ``geometric`` (decay to 1e-1 … 1e-300 in float64, to 1e-38 in
   float32 — values far below eps·s_max and into the subnormal range);
@@ -187,8 +187,11 @@ class Case:
 @st.composite
 def cases(draw, dtypes=(torch.float32, torch.float64), kinds=tuple(KINDS), max_dim=8, max_batch=3):
     dtype = draw(st.sampled_from(dtypes))
-    batch = draw(st.lists(st.integers(0, max_batch), min_size=0, max_size=2))
-    M, N = draw(st.integers(0, max_dim)), draw(st.integers(0, max_dim))
+    # Sizes from 1: hypothesis favours boundary values, and with 0 allowed most examples were
+    # empty (e.g. 60 of 80 in one test), checked only for shapes. Empty inputs have their own
+    # tests (tests/test_svd.py, tests/test_inputs.py).
+    batch = draw(st.lists(st.integers(1, max_batch), min_size=0, max_size=2))
+    M, N = draw(st.integers(1, max_dim)), draw(st.integers(1, max_dim))
     kind = draw(st.sampled_from(kinds))
     emax = 150 if dtype == torch.float64 else 18
     exponent = draw(st.one_of(st.just(0), st.integers(-emax, emax)))

@@ -1,5 +1,6 @@
-"""Reverse-mode derivatives: agreement with torch on generic inputs, gradcheck and
-gradgradcheck on generic, rank-deficient and repeated-σ inputs."""
+"""Reverse-mode derivatives: agreement with torch on generic inputs, gradcheck on generic,
+rank-deficient and repeated-σ inputs, gradgradcheck on generic inputs and at a zero singular
+value of a square matrix (at repeated ones second derivatives are not exact: README)."""
 import pytest
 import torch
 from torch.autograd import gradcheck, gradgradcheck
@@ -142,6 +143,25 @@ def test_gradgradcheck(gen, shape, full_matrices):
         U, S, Vh = torch_svdjac.svd(A, full_matrices=full_matrices)
         Uk, Vk = U[..., :K], Vh[..., :K, :].mT
         return (Uk * S.sqrt().unsqueeze(-2)) @ Vk.mT, Uk[..., :1] @ Uk[..., :1].mT, U[..., K:] @ U[..., K:].mT
+
+    assert gradgradcheck(fn, (A,))
+
+
+@pytest.mark.parametrize("loss", ["S2", "projector", "u3u3", "reconstruction"])
+def test_gradgradcheck_at_a_zero_singular_value_of_a_square_matrix(gen, loss):
+    """The README's claim: second derivatives stay exact at a single zero singular value of a
+    square matrix (S = (3, 1, 0)), unlike at a repeated one."""
+    A = with_spectrum(gen, [3.0, 1.0, 0.0], 3, 3).requires_grad_()
+    G = torch.randn(3, 3, generator=gen, dtype=torch.float64)
+
+    def fn(A):
+        U, S, Vh = torch_svdjac.svd(A)
+        return {
+            "S2": S.pow(2).sum(),
+            "projector": U[:, :2] @ U[:, :2].T,
+            "u3u3": torch.outer(U[:, 2], U[:, 2]),
+            "reconstruction": (((U * S) @ Vh) * G).sum(),
+        }[loss]
 
     assert gradgradcheck(fn, (A,))
 

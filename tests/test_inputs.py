@@ -77,6 +77,22 @@ def test_nested_refused(op, layout):
         ALL_OPS[op](A)
 
 
+@pytest.mark.parametrize("path", ["auto", "lapack"])
+def test_kernel_path_from_the_environment(path):
+    """SVDJAC_PATH selects the path at import (the subprocess tests of both paths rely on it):
+    the profiler names the kernel that ran (svd_jacobi: the fused one, svd_lapack)."""
+    code = (
+        "import torch, torch_svdjac\n"
+        "with torch.profiler.profile() as prof:\n"
+        "    torch_svdjac.svd(torch.eye(3, dtype=torch.float64))\n"
+        "names = {e.name for e in prof.events()}\n"
+        "print(torch_svdjac.get_path(), 'svdjac::svd_jacobi' in names, 'svdjac::svd_lapack' in names)\n"
+    )
+    env = dict(os.environ, SVDJAC_PATH=path)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == [path, str(path == "auto"), str(path == "lapack")]
+
+
 def test_bad_kernel_path_in_the_environment():
     """A bad SVDJAC_PATH named set_path's argument, which the user never passed."""
     env = dict(os.environ, SVDJAC_PATH="LAPACK")

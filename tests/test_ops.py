@@ -39,7 +39,7 @@ def test_opcheck(gen, dtype):
         for tol in (None, 1e-3):
             torch.library.opcheck(ops.svd_backward.default, (gU, gS, gVh, U, S, Vh, full, tol))
             torch.library.opcheck(ops.svd_backward.default, (None, gS, None, U, S, Vh, full, tol))
-            torch.library.opcheck(ops.svd_jvp.default, (torch.randn_like(A), U, S, Vh, full, tol))
+            torch.library.opcheck(ops.svd_jvp.default, (torch.randn(A.shape, generator=gen, dtype=A.dtype), U, S, Vh, full, tol))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -59,7 +59,7 @@ def test_kernels_match_reference(gen, dtype):
                 atol=atol,
                 rtol=0,
             )
-        dA = torch.randn_like(A)
+        dA = torch.randn(A.shape, generator=gen, dtype=A.dtype)
         for a, b in zip(ops.svd_jvp(dA, U, S, Vh, full, None), reference.svd_jvp(dA, U, S, Vh, full, None)):
             torch.testing.assert_close(a, b, atol=atol, rtol=0)
 

@@ -46,9 +46,11 @@ def errors(A, U, S, Vh):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_small_svd_no_worse_than_lapack(gen, dtype):
-    """Sets the paths itself (so the kernel_path fixture only repeats it)."""
+    """Sets the paths itself (so the kernel_path fixture only repeats it): the fused kernel
+    ("auto") against LAPACK ("lapack")."""
     eps = torch.finfo(dtype).eps
     A = torch.cat([torch.randn(100_000, 3, 3, generator=gen, dtype=torch.float64).to(dtype), adversarial(gen, dtype)])
+    torch_svdjac.set_path("auto")
     ours = torch_svdjac.svd(A)
     torch_svdjac.set_path("lapack")
     lapack = torch_svdjac.svd(A)

@@ -54,6 +54,26 @@ def test_covariance_of_through_svd(gen, mode):
     assert abs(float(cov.trace() / mc.trace()) - 1) < 0.08
 
 
+@pytest.mark.parametrize("mode", ["rev", "fwd"])
+def test_covariance_of_is_exactly_j_cov_jt(gen, mode):
+    """Against J Λ Jᵀ with J from an explicit reference Jacobian (torch.linalg.svd through
+    torch.autograd.functional.jacobian), for a non-square output and a non-isotropic Λ: the
+    trace comparison above cannot tell J from a permutation of its entries."""
+    A = torch.randn(4, 3, generator=gen, dtype=torch.float64)
+    L = torch.randn(12, 12, generator=gen, dtype=torch.float64)
+    cov_x = L @ L.T
+
+    def fn(A, svd=torch_svdjac.svd):
+        U, S, Vh = svd(A)
+        return torch.cat([(U[:, :1] @ U[:, :1].T).flatten(), S[:2] * S[1:]])  # (18,), sign-free
+
+    y, cov = covariance_of(fn, A, cov_x, mode=mode)
+    J = torch.autograd.functional.jacobian(lambda a: fn(a, svd=lambda m: torch.linalg.svd(m, full_matrices=False)), A)
+    J = J.reshape(18, 12)
+    assert y.shape == (18,) and cov.shape == (18, 18)
+    torch.testing.assert_close(cov, J @ cov_x @ J.T, rtol=1e-10, atol=1e-12)
+
+
 def test_covariance_of_checks_arguments():
     with pytest.raises(ValueError, match="mode"):
         covariance_of(torch.sin, torch.zeros(2), torch.eye(2), mode="central")

@@ -319,3 +319,24 @@ def test_float32_refined_and_long_focal_epipoles():
         e = epipoles_with_covariance(F, C).e1
         e_ref = epipoles_with_covariance(*fundamental_with_covariance(sc.points1[None], sc.points2[None], sigma=0.5)).e1
         assert float((e.double() - e_ref).abs().max() / e_ref.abs().max()) < 1e-2  # float32 conditioning: 1.2e-3 seen
+
+
+def test_epipole_covariances_are_exactly_j_cov_jt():
+    """cov_e1, cov_e2 against J Λ_F Jᵀ with J of the pixel epipoles through torch.linalg.svd (F's
+    singular values are distinct) by torch.autograd.functional.jacobian: they were checked only by
+    Monte-Carlo bands and gradcheck."""
+    s = scene(30, seed=4)
+    p1 = s.points1 + 0.5 * torch.randn(s.points1.shape, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    F, cov_F = fundamental_with_covariance(p1[None], s.points2[None], sigma=0.5)
+
+    def epipoles(f):
+        U, _, Vh = torch.linalg.svd(f.reshape(3, 3))
+        e1, e2 = Vh[2], U[:, 2]  # F e1 = 0, e2ᵀ F = 0
+        return torch.cat([e1[:2] / e1[2], e2[:2] / e2[2]])
+
+    ep = epipoles_with_covariance(F, cov_F)
+    J = torch.autograd.functional.jacobian(epipoles, F[0].flatten())
+    cov = J @ cov_F[0] @ J.T
+    torch.testing.assert_close(torch.cat([ep.e1[0], ep.e2[0]]), epipoles(F[0].flatten()), rtol=1e-10, atol=0)
+    torch.testing.assert_close(ep.cov_e1[0], cov[:2, :2], rtol=1e-8, atol=0)
+    torch.testing.assert_close(ep.cov_e2[0], cov[2:, 2:], rtol=1e-8, atol=0)

@@ -57,6 +57,28 @@ def test_noisy_weighted_and_unweighted_in_one_call_each():
     assert float(err_w[:, :2].median()) < 0.15 and float(err_u[:, :2].median()) < 0.15
 
 
+def test_weights_follow_the_covariances():
+    """Eq. 12's weighting does what it says: with one of three noisy Fs given a 1e8 times larger
+    covariance, the weighted estimate is the one from the other two alone (two Fs determine K:
+    their residuals vanish there), while the unweighted estimate from all three differs.
+    (The tests above would pass with cov_Fs ignored.)"""
+    gen = torch.Generator().manual_seed(5)
+    F_t, C_t = [], []
+    for s in scenes(10, 3, n_points=60):
+        F, C = fundamental_with_covariance(add_noise(s.points1, 1.0, generator=gen)[None],
+                                           add_noise(s.points2, 1.0, generator=gen)[None], sigma=1.0)
+        F_t.append(F[0])
+        C_t.append(C[0])
+    Fs, covs = torch.stack(F_t)[None], torch.stack(C_t)[None]
+    down = covs.clone()
+    down[:, 2] *= 1e8
+    weighted = params(self_calibrate(Fs, down, image_size=(640, 480), iterations=100))
+    two = params(self_calibrate(Fs[:, :2], covs[:, :2], image_size=(640, 480), iterations=100))
+    unweighted = params(self_calibrate(Fs, image_size=(640, 480), iterations=100))
+    torch.testing.assert_close(weighted, two, rtol=1e-6, atol=0)
+    assert float(((unweighted - two).abs() / two).max()) > 0.01
+
+
 def test_noise_free_recovery_general_intrinsics():
     """fx != fy and an off-centre principal point (make_scene with K), from the default start."""
     K = torch.tensor([[900.0, 0, 310], [0, 860, 250], [0, 0, 1]], dtype=torch.float64)

@@ -369,3 +369,22 @@ def test_intrinsics_batch_of_one_broadcasts():
     E = (s.K2.T @ fundamental_8point(p1, p2) @ s.K1)
     R, t = relative_pose(E, p1, p2, s.K1[None], s.K2[None])
     torch.testing.assert_close(R, s.R.expand(2, 3, 3), atol=1e-8, rtol=0)
+
+
+def test_essential_covariance_is_exactly_j_cov_jt():
+    """cov_E against J Λ_F Jᵀ with J of an independent E(F) = √2 unit(K2ᵀ F K1) (sign of the
+    largest entry) by torch.autograd.functional.jacobian: the Monte-Carlo bands let a 15 % error
+    through."""
+    s = scene(3)
+    p1 = add_noise(s.points1, 0.5, generator=torch.Generator().manual_seed(1))
+    F, cov_F = fundamental_with_covariance(p1[None], s.points2[None], sigma=0.5)
+
+    def E_of(f):
+        M = s.K2.T @ f.reshape(3, 3) @ s.K1
+        flat = M.flatten()
+        return (2.0**0.5) * flat / flat.norm() * torch.sign(flat[flat.abs().argmax()])
+
+    E, cov_E = essential_from_fundamental_with_covariance(F, cov_F, s.K1, s.K2)
+    J = torch.autograd.functional.jacobian(E_of, F[0].flatten())
+    torch.testing.assert_close(E[0].flatten(), E_of(F[0].flatten()), rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(cov_E[0], J @ cov_F[0] @ J.T, rtol=1e-9, atol=1e-15)

@@ -46,7 +46,7 @@ class RelativePose(NamedTuple):
 
 
 def _essential(Fflat: Tensor, K1: Tensor, K2: Tensor) -> Tensor:
-    # scale gauge: s_1 = s_2 = 1, i.e. ||E||_F = √2, largest entry positive
+    # scale gauge: ||E||_F = √2 (s_1 = s_2 = 1 for an exact essential matrix), largest entry positive
     return (2.0**0.5) * normalize_fundamental(K2.mT @ Fflat.reshape(3, 3) @ K1).flatten()
 
 
