@@ -47,7 +47,7 @@ bool small_svd(const T* a, int64_t bs, int64_t rs, int64_t cs, int64_t count, in
 // magnitude positive, and row k of Vh is flipped with it; extra columns of U and rows of Vh
 // (full_matrices) are normalised the same way on their own.
 template <typename T>
-void normalize_signs(T* U, T* Vh, int M, int N, int ku, int kv);
+void normalize_signs(T* U, T* Vh, int64_t M, int64_t N, int64_t ku, int64_t kv);
 
 // E, F (K x K, row-major, E[k][l] = 1/(s_l - s_k)) and Sinv of DESIGN.md D2/D3 with the
 // tolerance of D8 (tol == nullptr: the default 8 K eps s_max).

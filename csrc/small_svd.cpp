@@ -278,9 +278,9 @@ void finish(const Lanes& x, int w, int M, int N, bool full, Out* U, Out* S, Out*
 }
 
 template <typename T>
-int argmax_abs(const T* x, int n, int stride) {
-  int best = 0;
-  for (int i = 1; i < n; ++i)
+int64_t argmax_abs(const T* x, int64_t n, int64_t stride) {
+  int64_t best = 0;
+  for (int64_t i = 1; i < n; ++i)
     if (std::abs(x[i * stride]) > std::abs(x[best * stride])) best = i;
   return best;
 }
@@ -334,23 +334,24 @@ bool small_svd(const T* a, int64_t bs, int64_t rs, int64_t cs, int64_t count, in
 }
 
 template <typename T>
-void normalize_signs(T* U, T* Vh, int M, int N, int ku, int kv) {
-  const int K = std::min(M, N);
-  for (int c = 0; c < ku; ++c) {
+void normalize_signs(T* U, T* Vh, int64_t M, int64_t N, int64_t ku, int64_t kv) {
+  // (64-bit indices: a full_matrices U of the at::linalg_svd fallback, M > 8192, can pass 2^31.)
+  const int64_t K = std::min(M, N);
+  for (int64_t c = 0; c < ku; ++c) {
     if (U[argmax_abs(U + c, M, ku) * ku + c] >= T(0)) continue;
-    for (int i = 0; i < M; ++i) U[i * ku + c] = -U[i * ku + c];
+    for (int64_t i = 0; i < M; ++i) U[i * ku + c] = -U[i * ku + c];
     if (c < K)
-      for (int j = 0; j < N; ++j) Vh[c * N + j] = -Vh[c * N + j];
+      for (int64_t j = 0; j < N; ++j) Vh[c * N + j] = -Vh[c * N + j];
   }
-  for (int r = K; r < kv; ++r) {
+  for (int64_t r = K; r < kv; ++r) {
     if (Vh[r * N + argmax_abs(Vh + r * N, N, 1)] >= T(0)) continue;
-    for (int j = 0; j < N; ++j) Vh[r * N + j] = -Vh[r * N + j];
+    for (int64_t j = 0; j < N; ++j) Vh[r * N + j] = -Vh[r * N + j];
   }
 }
 
 template bool small_svd<float>(const float*, int64_t, int64_t, int64_t, int64_t, int, int, bool, float*, float*, float*);
 template bool small_svd<double>(const double*, int64_t, int64_t, int64_t, int64_t, int, int, bool, double*, double*, double*);
-template void normalize_signs<float>(float*, float*, int, int, int, int);
-template void normalize_signs<double>(double*, double*, int, int, int, int);
+template void normalize_signs<float>(float*, float*, int64_t, int64_t, int64_t, int64_t);
+template void normalize_signs<double>(double*, double*, int64_t, int64_t, int64_t, int64_t);
 
 }  // namespace svdjac
