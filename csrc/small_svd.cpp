@@ -120,7 +120,8 @@ double power_of_two_scale(double m) {
 }
 
 // The rotation test and zeta = (beta - alpha) / (2 gamma) of pair (p, q) of lane w, for a pair
-// whose squared sums leave the normal range (the squares of columns under ~1e-154, float64):
+// whose squared test leaves the normal range (alpha beta below `safe`: columns under ~1e-65 of
+// the largest entry, float64; their squares themselves underflow under ~1e-154):
 // each column is scaled by its own power of two, so that the cosine test is exact to rounding
 // however far apart the columns' sizes are. A zeta that overflows (columns ~1e300 apart) means
 // a rotation below rounding (t = 0).
