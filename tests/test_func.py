@@ -111,6 +111,26 @@ def test_compile_fullgraph(A, backend):
     torch.testing.assert_close(x.grad, y.grad)
 
 
+@pytest.mark.parametrize("transform", ["grad", "jacrev"])
+def test_reverse_transforms_inside_compile(A, transform):
+    """The README's claim: torch.func.grad / jacrev inside a compiled function (fullgraph) give
+    eager's answer. (Second-order reverse mode there does not: README.)"""
+
+    def loss(B):
+        U, S, Vh = torch_svdjac.svd(B)
+        return S.pow(3).sum() + (U[..., :1] @ U[..., :1].mT).sin().sum()
+
+    def outputs(B):
+        U, S, Vh = torch_svdjac.svd(B)
+        return torch.cat([S.pow(3), (U[..., :1] @ U[..., :1].mT).flatten()])
+
+    f = (lambda B: torch.func.grad(loss)(B)) if transform == "grad" else (lambda B: torch.func.jacrev(outputs)(B))
+    want = f(A)
+    assert float(want.abs().max()) > 0.1  # a zero derivative would fail the comparison below
+    torch._dynamo.reset()
+    torch.testing.assert_close(torch.compile(f, backend="aot_eager", fullgraph=True)(A), want, atol=1e-12, rtol=0)
+
+
 @pytest.mark.parametrize("transform", ["jvp", "jacfwd"])
 @pytest.mark.parametrize("fn", ["svd", "svd_jacobian"])
 def test_forward_mode_inside_compile(A, gen, transform, fn):
