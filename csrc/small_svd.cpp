@@ -85,6 +85,7 @@ template <typename In>
 bool load(Lanes& x, const In* a, int64_t bs, int64_t rs, int64_t cs, int n, int M, int N) {
   using T = Lanes::T;
   bool finite = true;
+  x.active = n;
   for (int w = 0; w < W; ++w) {
     T amax = T(0);
     for (int k = 0; k < N; ++k)
@@ -104,7 +105,6 @@ bool load(Lanes& x, const In* a, int64_t bs, int64_t rs, int64_t cs, int n, int 
           x.g[k][i][w] = direct ? x.g[k][i][w] * scale : std::ldexp(x.g[k][i][w], -e);
     }
     x.exponent[w] = e;
-    x.active = n;
     for (int k = 0; k < N; ++k)
       for (int j = 0; j < N; ++j) x.v[k][j][w] = j == k ? T(1) : T(0);
   }
@@ -239,7 +239,7 @@ void finish(const Lanes& x, int w, int M, int N, bool full, Out* U, Out* S, Out*
       }
     }
     norm[k] = std::sqrt(n2);
-    sigma[k] = scale[k] == T(1) ? norm[k] : norm[k] / scale[k];
+    sigma[k] = norm[k] / scale[k];  // (exact: scale is a power of two, 1 unless the column is tiny)
   }
   // Descending; ties keep column order (insertion sort: stable, N <= 8).
   for (int k = 1; k < N; ++k)

@@ -237,7 +237,7 @@ def test_mahalanobis_and_coverage_check_their_values():
     torch.testing.assert_close(mahalanobis(x, m, torch.diag(torch.tensor([4.0, -1e-20]))), torch.tensor([0.5]))
 
 
-def test_checks_of_a_bug_hunt():
+def test_empty_samples_asymmetric_cov_integer_jacobian_and_no_variables():
     """coverage of no samples was NaN, its p error named chi2_radius(); an asymmetric cov was read
     through one triangle by eigh; integer Jacobians passed; no variables (X = 0) raised a
     self-contradictory shape error instead of giving Λ_y = 0."""

@@ -20,10 +20,10 @@ def _split_jacobian(jacobian: Tensor, n_in: int, batch_dims: int) -> Tensor:
     """Reshapes J (*B, *y_shape, *x_shape) to (*B, Y, X) where X = n_in."""
     batch = jacobian.shape[:batch_dims]
     rest = jacobian.shape[batch_dims:]
+    zeros = [i for i, d in enumerate(rest) if d == 0]
+    if n_in == 0 and zeros:  # no variables: x_shape runs from the last zero-size dim (Λ_y = 0)
+        return jacobian.reshape(*batch, math.prod(rest[: zeros[-1]]), 0)
     size, split = 1, len(rest)
-    if n_in == 0:  # no variables: x_shape runs from the last zero-size dim (Λ_y = 0)
-        zeros = [i for i, d in enumerate(rest) if d == 0]
-        size, split = (0, zeros[-1]) if zeros else (1, split)
     while split > 0 and size < n_in:
         split -= 1
         size *= rest[split]
