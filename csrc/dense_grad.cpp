@@ -134,7 +134,7 @@ void dense_backward(const T* gU, const T* gS, const T* gVh, const T* U, const T*
   const int64_t K = std::min(M, N), X = std::max(M, N) - K;
   T *E = scratch, *F = E + K * K, *JU = F + K * K, *JV = JU + K * K, *gP = JV + K * K, *Sinv = gP + K * K;
   T *perp = Sinv + K, *left = perp + X * K, *W = left + M * K, *rightT = W + M * K;
-  scalar_coupling(S, static_cast<int>(K), tol, E, F, Sinv);
+  const T inv = scalar_coupling(S, static_cast<int>(K), tol, E, F, Sinv);  // in units of 1/inv
   for (int64_t i = 0; i < K * K; ++i) gP[i] = T(0);
   if (gS)
     for (int64_t k = 0; k < K; ++k) gP[k * K + k] = gS[k];
@@ -143,7 +143,7 @@ void dense_backward(const T* gU, const T* gS, const T* gVh, const T* U, const T*
     gemm<T>(true, false, K, K, M, T(1), U, ku, gU, ku, T(0), JU, K);
     for (int64_t k = 0; k < K; ++k)
       for (int64_t l = 0; l < K; ++l)
-        gP[k * K + l] += T(0.5) * (JU[k * K + l] - JU[l * K + k]) * (E[k * K + l] + F[k * K + l]);
+        gP[k * K + l] += T(0.5) * (JU[k * K + l] - JU[l * K + k]) * (E[k * K + l] + F[k * K + l]) * inv;
     if (M > K) {
       has_left = true;
       copy_block(left, K, gU, ku, M, K);
@@ -153,14 +153,14 @@ void dense_backward(const T* gU, const T* gS, const T* gVh, const T* U, const T*
         gemm<T>(false, false, M, K, ku - K, T(-1), U + K, ku, perp, K, T(1), left, K);
       }
       for (int64_t i = 0; i < M; ++i)
-        for (int64_t k = 0; k < K; ++k) left[i * K + k] *= Sinv[k];
+        for (int64_t k = 0; k < K; ++k) left[i * K + k] = left[i * K + k] * Sinv[k] * inv;
     }
   }
   if (gVh) {
     gemm<T>(false, true, K, K, N, T(1), Vh, N, gVh, N, T(0), JV, K);
     for (int64_t k = 0; k < K; ++k)
       for (int64_t l = 0; l < K; ++l)
-        gP[k * K + l] += T(0.5) * (JV[k * K + l] - JV[l * K + k]) * (E[k * K + l] - F[k * K + l]);
+        gP[k * K + l] += T(0.5) * (JV[k * K + l] - JV[l * K + k]) * (E[k * K + l] - F[k * K + l]) * inv;
     if (N > K) {
       has_right = true;
       copy_block(rightT, N, gVh, N, K, N);
@@ -170,7 +170,7 @@ void dense_backward(const T* gU, const T* gS, const T* gVh, const T* U, const T*
         gemm<T>(true, false, K, N, kv - K, T(-1), perp, K, Vh + K * N, N, T(1), rightT, N);
       }
       for (int64_t k = 0; k < K; ++k)
-        for (int64_t j = 0; j < N; ++j) rightT[k * N + j] *= Sinv[k];
+        for (int64_t j = 0; j < N; ++j) rightT[k * N + j] = rightT[k * N + j] * Sinv[k] * inv;
     }
   }
   T* UgP = has_left ? left : W;  // U gP (+ left)
@@ -179,7 +179,7 @@ void dense_backward(const T* gU, const T* gS, const T* gVh, const T* U, const T*
   if (has_right) gemm<T>(false, false, M, N, K, T(1), U, ku, rightT, N, T(1), gA, N);
 }
 
-// P = U^T dA V, dS = diag P, sym = (P + P^T) o E, skew = (P - P^T) o F;
+// P = U^T dA V, dS = diag P, sym = (P + P^T) o E, skew = (P - P^T) o F (computed scaled, as small_jvp);
 //   dU = U (sym + skew) / 2 + (dA V - U P) S+            (the second term when M > K),
 //   dV = V (sym - skew) / 2 + (dA^T U - V P^T) S+        (N > K),
 //   full_matrices: dU_perp = -U (S+ o (U_perp^T dA V)^T), dV_perp = -V (S+ o (V_perp^T dA^T U)^T).
@@ -190,15 +190,16 @@ void dense_jvp(const T* dA, const T* U, const T* S, const T* Vh, int64_t M, int6
   T *E = scratch, *F = E + K * K, *P = F + K * K, *Cu = P + K * K, *Cv = Cu + K * K, *Sinv = Cv + K * K;
   T *dAV = Sinv + K, *tmp = dAV + M * K, *dAtUT = tmp + M * K, *tmpT = dAtUT + K * N, *Xs = tmpT + K * N,
     *Y = Xs + X * K;
-  scalar_coupling(S, static_cast<int>(K), tol, E, F, Sinv);
+  const T inv = scalar_coupling(S, static_cast<int>(K), tol, E, F, Sinv);  // in units of 1/inv
   gemm<T>(false, true, M, K, N, T(1), dA, N, Vh, N, T(0), dAV, K);
   gemm<T>(true, false, K, K, M, T(1), U, ku, dAV, K, T(0), P, K);
   for (int64_t k = 0; k < K; ++k) {
     dS[k] = P[k * K + k];
-    for (int64_t l = 0; l < K; ++l) {
-      const T sym = (P[k * K + l] + P[l * K + k]) * E[k * K + l], skw = (P[k * K + l] - P[l * K + k]) * F[k * K + l];
-      Cu[k * K + l] = T(0.5) * (sym + skw);
-      Cv[k * K + l] = T(0.5) * (sym - skw);
+    for (int64_t l = 0; l < K; ++l) {  // as small_jvp: halves of P in units of the scale, 0 at k = l
+      const T a = T(0.5) * P[k * K + l] * inv, b = T(0.5) * P[l * K + k] * inv;
+      const T sym = k == l ? T(0) : (a + b) * E[k * K + l], skw = k == l ? T(0) : (a - b) * F[k * K + l];
+      Cu[k * K + l] = sym + skw;
+      Cv[k * K + l] = sym - skw;
     }
   }
   gemm<T>(false, false, M, K, K, T(1), U, ku, Cu, K, T(0), dU, ku);
@@ -207,25 +208,25 @@ void dense_jvp(const T* dA, const T* U, const T* S, const T* Vh, int64_t M, int6
     copy_block(tmp, K, dAV, K, M, K);
     gemm<T>(false, false, M, K, K, T(-1), U, ku, P, K, T(1), tmp, K);
     for (int64_t i = 0; i < M; ++i)
-      for (int64_t k = 0; k < K; ++k) dU[i * ku + k] += tmp[i * K + k] * Sinv[k];
+      for (int64_t k = 0; k < K; ++k) dU[i * ku + k] += tmp[i * K + k] * inv * Sinv[k];
   }
   if (N > K) {
     gemm<T>(true, false, K, N, M, T(1), U, ku, dA, N, T(0), dAtUT, N);
     copy_block(tmpT, N, dAtUT, N, K, N);
     gemm<T>(false, false, K, N, K, T(-1), P, K, Vh, N, T(1), tmpT, N);
     for (int64_t k = 0; k < K; ++k)
-      for (int64_t j = 0; j < N; ++j) dVh[k * N + j] += tmpT[k * N + j] * Sinv[k];
+      for (int64_t j = 0; j < N; ++j) dVh[k * N + j] += tmpT[k * N + j] * inv * Sinv[k];
   }
   if (ku > K) {  // full_matrices, M > K
     gemm<T>(true, false, M - K, K, M, T(1), U + K, ku, dAV, K, T(0), Xs, K);
     for (int64_t k = 0; k < K; ++k)
-      for (int64_t c = 0; c < M - K; ++c) Y[k * (M - K) + c] = Xs[c * K + k] * Sinv[k];
+      for (int64_t c = 0; c < M - K; ++c) Y[k * (M - K) + c] = Xs[c * K + k] * inv * Sinv[k];
     gemm<T>(false, false, M, M - K, K, T(-1), U, ku, Y, M - K, T(0), dU + K, ku);
   }
   if (kv > K) {  // full_matrices, N > K
     gemm<T>(false, true, N - K, K, N, T(1), Vh + K * N, N, dAtUT, N, T(0), Xs, K);
     for (int64_t k = 0; k < K; ++k)
-      for (int64_t c = 0; c < N - K; ++c) Y[k * (N - K) + c] = Xs[c * K + k] * Sinv[k];
+      for (int64_t c = 0; c < N - K; ++c) Y[k * (N - K) + c] = Xs[c * K + k] * inv * Sinv[k];
     gemm<T>(true, false, N - K, N, K, T(-1), Y, N - K, Vh, N, T(0), dVh + K * N, N);
   }
 }

@@ -49,10 +49,15 @@ bool small_svd(const T* a, int64_t bs, int64_t rs, int64_t cs, int64_t count, in
 template <typename T>
 void normalize_signs(T* U, T* Vh, int64_t M, int64_t N, int64_t ku, int64_t kv);
 
-// E, F (K x K, row-major, E[k][l] = 1/(s_l - s_k)) and Sinv of DESIGN.md D2/D3 with the
-// tolerance of D8 (tol == nullptr: the default 8 K eps s_max).
+// E, F (K x K, row-major) and Sinv of DESIGN.md D2/D3 with the tolerance of D8 (tol ==
+// nullptr: the default 8 K eps s_max), in units of a power of two c near s_max:
+// E[k][l] = c/(s_l - s_k), F[k][l] = c/(s_l + s_k), Sinv[k] = c/s_k. Returns 1/c. Scaled, they
+// stay finite at any scale (1/(s_l - s_k) itself overflows for a gap above the tolerance when
+// s_max is below ~1e-294 in double, ~1e-32 in float, and s_l + s_k can overflow near the top of
+// the range): a caller forms its product with them first and multiplies by 1/c after, which
+// in the normal range gives the same bits as the unscaled product.
 template <typename T>
-void scalar_coupling(const T* S, int K, const double* tol, T* E, T* F, T* Sinv);
+T scalar_coupling(const T* S, int K, const double* tol, T* E, T* F, T* Sinv);
 
 // gA (M x N) = VJP of DESIGN.md D5/D6; gU, gS, gVh may be null (zero). Shapes as small_svd.
 template <typename T>

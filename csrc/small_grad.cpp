@@ -10,17 +10,31 @@
 namespace svdjac {
 
 template <typename T>
-void scalar_coupling(const T* S, int K, const double* tol, T* E, T* F, T* Sinv) {
+T scalar_coupling(const T* S, int K, const double* tol, T* E, T* F, T* Sinv) {
   const double eps = std::numeric_limits<T>::epsilon();
   const double tau = tol ? *tol : (K > 0 ? 8.0 * K * eps * static_cast<double>(S[0]) : 0.0);
-  for (int k = 0; k < K; ++k) {
-    for (int l = 0; l < K; ++l) {
-      const T diff = S[l] - S[k], sum = S[l] + S[k];
-      E[k * K + l] = (k != l && std::abs(diff) > tau) ? T(1) / diff : T(0);
-      F[k * K + l] = (k != l && sum > tau) ? T(1) / sum : T(0);
-    }
-    Sinv[k] = S[k] > tau ? T(1) / S[k] : T(0);
+  // c = 2^e with s_max in [c, 2c), clamped so that c and 1/c are normal numbers: scaling by c
+  // is exact, and the scaled s_k lie in [0, 2) (below 4 at the clamp).
+  T c = T(1);
+  if (K > 0 && S[0] > T(0) && std::isfinite(S[0])) {
+    int e = 0;
+    std::frexp(S[0], &e);
+    const int limit = std::numeric_limits<T>::max_exponent - 2;
+    c = std::ldexp(T(1), std::clamp(e - 1, -limit, limit));
   }
+  const T inv = T(1) / c;
+  for (int k = 0; k < K; ++k) {
+    const T sk = S[k] * inv;
+    for (int l = 0; l < K; ++l) {
+      // The tests on the unscaled values (a sum that overflows is above any tolerance).
+      const bool distinct = k != l && std::abs(S[l] - S[k]) > tau, nonzero = k != l && S[l] + S[k] > tau;
+      const T sl = S[l] * inv;
+      E[k * K + l] = distinct ? T(1) / (sl - sk) : T(0);
+      F[k * K + l] = nonzero ? T(1) / (sl + sk) : T(0);
+    }
+    Sinv[k] = S[k] > tau ? T(1) / sk : T(0);
+  }
+  return inv;
 }
 
 namespace {
@@ -32,7 +46,7 @@ void small_backward(const T* gU, const T* gS, const T* gVh, const T* U, const T*
                     int M, int N, int ku, int kv, const double* tol, T* gA) {
   const int K = std::min(M, N);
   T E[L * L], F[L * L], Sinv[L];
-  scalar_coupling(S, K, tol, E, F, Sinv);
+  const T inv = scalar_coupling(S, K, tol, E, F, Sinv);  // E, F, Sinv in units of 1/inv
   // V[j][k] = Vh[k][j] for the first K rows
   T gP[L][L] = {}, left[L][L] = {}, right[L][L] = {};
   for (int k = 0; k < K; ++k) gP[k][k] = gS ? gS[k] : T(0);
@@ -45,7 +59,7 @@ void small_backward(const T* gU, const T* gS, const T* gVh, const T* U, const T*
         JU[k][l] = acc;
       }
     for (int k = 0; k < K; ++k)
-      for (int l = 0; l < K; ++l) gP[k][l] += T(0.5) * (JU[k][l] - JU[l][k]) * (E[k * K + l] + F[k * K + l]);
+      for (int l = 0; l < K; ++l) gP[k][l] += T(0.5) * (JU[k][l] - JU[l][k]) * (E[k * K + l] + F[k * K + l]) * inv;
     if (M > K) {
       T perp[L][L] = {};  // gU_perp^T U_k (extra columns of full_matrices)
       for (int c = K; c < ku; ++c)
@@ -56,7 +70,7 @@ void small_backward(const T* gU, const T* gS, const T* gVh, const T* U, const T*
           T t = gU[i * ku + k];  // (I - U U^T) gU  (D3), minus U_perp gU_perp^T U  (D6)
           for (int l = 0; l < K; ++l) t -= U[i * ku + l] * JU[l][k];
           for (int c = K; c < ku; ++c) t -= U[i * ku + c] * perp[c][k];
-          left[i][k] = t * Sinv[k];
+          left[i][k] = t * Sinv[k] * inv;
         }
     }
   }
@@ -69,7 +83,7 @@ void small_backward(const T* gU, const T* gS, const T* gVh, const T* U, const T*
         JV[k][l] = acc;
       }
     for (int k = 0; k < K; ++k)
-      for (int l = 0; l < K; ++l) gP[k][l] += T(0.5) * (JV[k][l] - JV[l][k]) * (E[k * K + l] - F[k * K + l]);
+      for (int l = 0; l < K; ++l) gP[k][l] += T(0.5) * (JV[k][l] - JV[l][k]) * (E[k * K + l] - F[k * K + l]) * inv;
     if (N > K) {
       T perp[L][L] = {};  // gV_perp^T V_k
       for (int c = K; c < kv; ++c)
@@ -80,7 +94,7 @@ void small_backward(const T* gU, const T* gS, const T* gVh, const T* U, const T*
           T t = gVh[k * N + j];
           for (int l = 0; l < K; ++l) t -= Vh[l * N + j] * JV[l][k];
           for (int c = K; c < kv; ++c) t -= Vh[c * N + j] * perp[c][k];
-          right[j][k] = t * Sinv[k];
+          right[j][k] = t * Sinv[k] * inv;
         }
     }
   }
@@ -105,7 +119,7 @@ void small_jvp(const T* dA, const T* U, const T* S, const T* Vh, int M, int N, i
                const double* tol, T* dU, T* dS, T* dVh) {
   const int K = std::min(M, N);
   T E[L * L], F[L * L], Sinv[L];
-  scalar_coupling(S, K, tol, E, F, Sinv);
+  const T inv = scalar_coupling(S, K, tol, E, F, Sinv);  // E, F, Sinv in units of 1/inv
   T dAV[L][L], dAtU[L][L], P[L][L];
   for (int i = 0; i < M; ++i)
     for (int k = 0; k < K; ++k) {
@@ -129,9 +143,13 @@ void small_jvp(const T* dA, const T* U, const T* S, const T* Vh, int M, int N, i
   for (int k = 0; k < K; ++k) {
     dS[k] = P[k][k];  // D1
     for (int l = 0; l < K; ++l) {
-      const T sym = (P[k][l] + P[l][k]) * E[k * K + l], skew = (P[k][l] - P[l][k]) * F[k * K + l];
-      omU[k][l] = T(0.5) * (sym + skew);  // D2
-      omV[k][l] = T(0.5) * (sym - skew);
+      // D2, with the halves of P in units of the scale first: neither P_kl + P_lk nor a
+      // product with a coupling overflows unless the answer does (and E, F are 0 at k = l,
+      // where inf * 0 would be NaN).
+      const T a = T(0.5) * P[k][l] * inv, b = T(0.5) * P[l][k] * inv;
+      const T sym = k == l ? T(0) : (a + b) * E[k * K + l], skew = k == l ? T(0) : (a - b) * F[k * K + l];
+      omU[k][l] = sym + skew;
+      omV[k][l] = sym - skew;
     }
   }
   for (int i = 0; i < M; ++i)
@@ -141,7 +159,7 @@ void small_jvp(const T* dA, const T* U, const T* S, const T* Vh, int M, int N, i
         acc += U[i * ku + l] * omU[l][k];
         proj += U[i * ku + l] * P[l][k];
       }
-      if (M > K) acc += (dAV[i][k] - proj) * Sinv[k];  // D3
+      if (M > K) acc += (dAV[i][k] - proj) * inv * Sinv[k];  // D3
       dU[i * ku + k] = acc;
     }
   for (int j = 0; j < N; ++j)
@@ -151,7 +169,7 @@ void small_jvp(const T* dA, const T* U, const T* S, const T* Vh, int M, int N, i
         acc += Vh[l * N + j] * omV[l][k];
         proj += Vh[l * N + j] * P[k][l];
       }
-      if (N > K) acc += (dAtU[j][k] - proj) * Sinv[k];
+      if (N > K) acc += (dAtU[j][k] - proj) * inv * Sinv[k];
       dVh[k * N + j] = acc;
     }
   for (int c = K; c < ku; ++c) {  // D6: dU_perp = -U S+ (U_perp^T dA V)^T
@@ -159,7 +177,7 @@ void small_jvp(const T* dA, const T* U, const T* S, const T* Vh, int M, int N, i
     for (int k = 0; k < K; ++k) {
       T acc = T(0);
       for (int r = 0; r < M; ++r) acc += U[r * ku + c] * dAV[r][k];
-      w[k] = acc * Sinv[k];
+      w[k] = acc * inv * Sinv[k];
     }
     for (int i = 0; i < M; ++i) {
       T acc = T(0);
@@ -172,7 +190,7 @@ void small_jvp(const T* dA, const T* U, const T* S, const T* Vh, int M, int N, i
     for (int k = 0; k < K; ++k) {
       T acc = T(0);
       for (int s = 0; s < N; ++s) acc += Vh[c * N + s] * dAtU[s][k];
-      w[k] = acc * Sinv[k];
+      w[k] = acc * inv * Sinv[k];
     }
     for (int j = 0; j < N; ++j) {
       T acc = T(0);
@@ -183,7 +201,7 @@ void small_jvp(const T* dA, const T* U, const T* S, const T* Vh, int M, int N, i
 }
 
 #define SVDJAC_INSTANTIATE(T)                                                                  \
-  template void scalar_coupling<T>(const T*, int, const double*, T*, T*, T*);                 \
+  template T scalar_coupling<T>(const T*, int, const double*, T*, T*, T*);                 \
   template void small_backward<T>(const T*, const T*, const T*, const T*, const T*, const T*, \
                                   int, int, int, int, const double*, T*);                     \
   template void small_jvp<T>(const T*, const T*, const T*, const T*, int, int, int, int,      \

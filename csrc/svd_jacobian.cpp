@@ -193,15 +193,17 @@ class JacobianKernel {
       for (int64_t b = 0; b < N; ++b) p.V[b * K + m] = x.Vh[m * N + b];
     // E, F and S+ (D2, D3, D8); C+/2 and C-/2 stored transposed (cp[k * K + m] = C+_mk / 2).
     const double tol_value = tol_.value_or(0.0);
-    scalar_coupling(x.S, static_cast<int>(K), tol_ ? &tol_value : nullptr, p.E, p.F, p.rho_u);
+    // Taken out of scalar_coupling's units at once: Jacobian entries that overflow are those
+    // of a gap or s_k below ~1/max, which do overflow.
+    const scalar_t inv = scalar_coupling(x.S, static_cast<int>(K), tol_ ? &tol_value : nullptr, p.E, p.F, p.rho_u);
     for (int64_t k = 0; k < K; ++k)
       for (int64_t m = 0; m < K; ++m) {
         const scalar_t e = p.E[m * K + k], f = p.F[m * K + k];
-        p.cp[k * K + m] = scalar_t(0.5) * (e + f);
-        p.cm[k * K + m] = scalar_t(0.5) * (e - f);
+        p.cp[k * K + m] = scalar_t(0.5) * (e + f) * inv;
+        p.cm[k * K + m] = scalar_t(0.5) * (e - f) * inv;
       }
     for (int64_t k = 0; k < K; ++k) {
-      const scalar_t sinv = p.rho_u[k];
+      const scalar_t sinv = p.rho_u[k] * inv;
       p.rho_u[k] = M > K ? sinv : scalar_t(0);
       p.rho_v[k] = N > K ? sinv : scalar_t(0);
     }

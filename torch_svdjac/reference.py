@@ -6,6 +6,7 @@ backward), and is the oracle the tests compare the kernels with.
 """
 from __future__ import annotations
 
+import math
 from typing import NamedTuple, Optional, Tuple
 
 import torch
@@ -16,9 +17,15 @@ DEFAULT_TOL_FACTOR = 8.0
 
 
 class Coupling(NamedTuple):
-    E: Tensor  # (..., K, K): 1/(s_l - s_k), 0 where |s_l - s_k| <= tau and on the diagonal
-    F: Tensor  # (..., K, K): 1/(s_l + s_k), 0 where s_l + s_k <= tau and on the diagonal
-    Sinv: Tensor  # (..., K): 1/s_k, 0 where s_k <= tau
+    """E, F and S+ in units of ``inv`` = 1/c, for c a power of two near s_max: E·inv and so on
+    are the true values, but 1/(s_l - s_k) itself overflows for a gap above the tolerance when
+    s_max is tiny (below ~1e-294 in float64). Form products with E, F, Sinv first and multiply
+    by ``inv`` after, as the C++ kernels do (in the normal range that gives the same values)."""
+
+    E: Tensor  # (..., K, K): c/(s_l - s_k), 0 where |s_l - s_k| <= tau and on the diagonal
+    F: Tensor  # (..., K, K): c/(s_l + s_k), 0 where s_l + s_k <= tau and on the diagonal
+    Sinv: Tensor  # (..., K): c/s_k, 0 where s_k <= tau
+    inv: Tensor  # (..., 1): 1/c
 
 
 def default_tol(S: Tensor) -> Tensor:
@@ -36,19 +43,30 @@ def coupling(S: Tensor, tol: Optional[float] = None) -> Coupling:
         tau = default_tol(S)
     else:
         tau = torch.full((*S.shape[:-1], 1), float(tol), dtype=S.dtype, device=S.device)
+    # c = 2^e with s_max in [c, 2c), clamped so that c and 1/c are normal (scaling is exact);
+    # detached, like tau.
+    smax = S[..., :1].detach() if K else S.new_zeros((*S.shape[:-1], 1))
+    limit = int(math.log2(torch.finfo(S.dtype).max)) - 1
+    exponent = (torch.frexp(smax).exponent - 1).clamp(-limit, limit)
+    ordinary = (smax > 0) & smax.isfinite()
+    inv = torch.where(ordinary, torch.ldexp(torch.ones_like(smax), -exponent), torch.ones_like(smax))
     sk, sl = S.unsqueeze(-1), S.unsqueeze(-2)
-    diff, total = sl - sk, sl + sk
     offdiag = ~torch.eye(K, dtype=torch.bool, device=S.device)
     tau2 = tau.unsqueeze(-1)
+    # The tests on the unscaled values (a sum that overflows is above any tolerance).
+    distinct = ((sl - sk).abs() > tau2) & offdiag
+    nonzero = (sl + sk > tau2) & offdiag
+    s_scaled = S * inv
+    sk, sl = s_scaled.unsqueeze(-1), s_scaled.unsqueeze(-2)
 
     def safe_reciprocal(x: Tensor, keep: Tensor) -> Tensor:
         # where() on a reciprocal of 0 would leak NaN into second derivatives.
         return torch.where(keep, 1.0 / torch.where(keep, x, torch.ones_like(x)), torch.zeros_like(x))
 
-    E = safe_reciprocal(diff, (diff.abs() > tau2) & offdiag)
-    F = safe_reciprocal(total, (total > tau2) & offdiag)
-    Sinv = safe_reciprocal(S, S > tau)
-    return Coupling(E, F, Sinv)
+    E = safe_reciprocal(sl - sk, distinct)
+    F = safe_reciprocal(sl + sk, nonzero)
+    Sinv = safe_reciprocal(s_scaled, S > tau)
+    return Coupling(E, F, Sinv, inv)
 
 
 def svd(A: Tensor, full_matrices: bool = False) -> Tuple[Tensor, Tensor, Tensor]:
@@ -84,6 +102,7 @@ def svd_backward(
         return U.new_zeros((*batch, M, N))
     c = coupling(S, tol)
     sinv_cols = c.Sinv.unsqueeze(-2)
+    inv2 = c.inv.unsqueeze(-1)
 
     # gP = diag(gS) + 1/2 (J_U - J_U^T) o (E + F) + 1/2 (J_V - J_V^T) o (E - F)
     gP = torch.diag_embed(gS) if gS is not None else U.new_zeros((*batch, K, K))
@@ -91,21 +110,21 @@ def svd_backward(
     if gU is not None:
         gUk = gU[..., :K]
         JU = Uk.mT @ gUk
-        gP = gP + 0.5 * (JU - JU.mT) * (c.E + c.F)
+        gP = gP + 0.5 * (JU - JU.mT) * (c.E + c.F) * inv2
         if M > K:
             t = gUk - Uk @ JU  # (I - U U^T) gU   (D3)
             if gU.shape[-1] > K:  # minus U_perp gU_perp^T U   (D6)
                 t = t - U[..., K:] @ (gU[..., K:].mT @ Uk)
-            left = t * sinv_cols
+            left = t * sinv_cols * inv2
     if gVh is not None:
         gVk = gVh[..., :K, :].mT
         JV = Vk.mT @ gVk
-        gP = gP + 0.5 * (JV - JV.mT) * (c.E - c.F)
+        gP = gP + 0.5 * (JV - JV.mT) * (c.E - c.F) * inv2
         if N > K:
             t = gVk - Vk @ JV  # (I - V V^T) gV   (D3)
             if gVh.shape[-2] > K:  # minus V_perp gV_perp^T V   (D6)
                 t = t - Vh[..., K:, :].mT @ (gVh[..., K:, :] @ Vk)
-            right = t * sinv_cols
+            right = t * sinv_cols * inv2
     # gA = U gP V^T + left V^T + U right^T
     head = Uk @ gP if left is None else Uk @ gP + left
     gA = head @ Vk.mT
@@ -129,24 +148,32 @@ def svd_jvp(
     Uk, Vk = U[..., :K], Vh[..., :K, :].mT
     c = coupling(S, tol)
     sinv_cols = c.Sinv.unsqueeze(-2)
+    inv2 = c.inv.unsqueeze(-1)
 
     dAV = dA @ Vk
     dAtU = dA.mT @ Uk
     P = Uk.mT @ dAV  # P = U^T dA V
     dS = P.diagonal(dim1=-2, dim2=-1)  # D1
-    sym, skew = (P + P.mT) * c.E, (P - P.mT) * c.F  # D2: x + y and x - y
-    dU = Uk @ (0.5 * (sym + skew))
-    dV = Vk @ (0.5 * (sym - skew))
+    # D2: halves of x + y and x - y, with P in units of the scale first: neither P + P^T nor a
+    # product with a coupling overflows unless the answer does (E, F are 0 on the diagonal,
+    # which the mask keeps out of an inf * 0).
+    half = 0.5 * P * inv2
+    off = ~torch.eye(K, dtype=torch.bool, device=P.device)
+    zero = torch.zeros_like(half)
+    sym = torch.where(off, (half + half.mT) * c.E, zero)
+    skew = torch.where(off, (half - half.mT) * c.F, zero)
+    dU = Uk @ (sym + skew)
+    dV = Vk @ (sym - skew)
     if M > K:  # D3
-        dU = dU + (dAV - Uk @ P) * sinv_cols
+        dU = dU + (dAV - Uk @ P) * inv2 * sinv_cols
     if N > K:
-        dV = dV + (dAtU - Vk @ P.mT) * sinv_cols
+        dV = dV + (dAtU - Vk @ P.mT) * inv2 * sinv_cols
     if full_matrices and M > K:  # D6: dU_perp = -U S+ V^T dA^T U_perp
         Up = U[..., K:]
-        dU = torch.cat([dU, -Uk @ ((Up.mT @ dAV).mT * c.Sinv.unsqueeze(-1))], dim=-1)
+        dU = torch.cat([dU, -Uk @ ((Up.mT @ dAV).mT * inv2 * c.Sinv.unsqueeze(-1))], dim=-1)
     if full_matrices and N > K:  # D6: dV_perp = -V S+ U^T dA V_perp
         Vp = Vh[..., K:, :].mT
-        dV = torch.cat([dV, -Vk @ ((Vp.mT @ dAtU).mT * c.Sinv.unsqueeze(-1))], dim=-1)
+        dV = torch.cat([dV, -Vk @ ((Vp.mT @ dAtU).mT * inv2 * c.Sinv.unsqueeze(-1))], dim=-1)
     return dU, dS, dV.mT
 
 
@@ -159,15 +186,16 @@ def svd_jacobian(U: Tensor, S: Tensor, Vh: Tensor, tol: Optional[float] = None) 
     M, N, K = U.shape[-2], Vh.shape[-1], S.shape[-1]
     V = Vh.mT
     c = coupling(S, tol)
-    cp = (c.E + c.F).mT.unsqueeze(-2)  # [k, ., m] = C+[m, k]
-    cm = (c.E - c.F).mT.unsqueeze(-2)
+    inv2 = c.inv.unsqueeze(-1)  # out of the coupling's units at once, as the C++ kernel
+    cp = ((c.E + c.F) * inv2).mT.unsqueeze(-2)  # [k, ., m] = C+[m, k]
+    cm = ((c.E - c.F) * inv2).mT.unsqueeze(-2)
     Ub, Vb = U.unsqueeze(-3), V.unsqueeze(-3)
     T1 = (Ub * cp) @ U.mT.unsqueeze(-3)  # T1[k, a, i] = Σ_m U_am U_im C+_mk
     T2 = (Ub * cm) @ V.mT.unsqueeze(-3)  # T2[k, a, j] = Σ_m U_am V_jm C-_mk
     T3 = (Vb * cm) @ U.mT.unsqueeze(-3)  # T3[k, b, i] = Σ_m V_bm U_im C-_mk
     T4 = (Vb * cp) @ V.mT.unsqueeze(-3)  # T4[k, b, j] = Σ_m V_bm V_jm C+_mk
     X1, Y2 = 0.5 * T1, 0.5 * T4
-    sinv = c.Sinv[..., :, None, None]
+    sinv = (c.Sinv * c.inv)[..., :, None, None]
     if M > K:  # D3: + (I - U Uᵀ)_ai / s_k
         X1 = X1 + (torch.eye(M, dtype=U.dtype, device=U.device) - U @ U.mT).unsqueeze(-3) * sinv
     if N > K:  # D3: + (I - V Vᵀ)_bj / s_k
