@@ -149,7 +149,7 @@ def test_refined_covariance_monte_carlo():
     samples = []
     for _ in range(120):
         p1, p2 = add_noise(s.points1, sigma, generator=gen), add_noise(s.points2, sigma, generator=gen)
-        samples.append(_refined_F(_refine_theta(p1, p2, None, 10), p1, p2))
+        samples.append(_refined_F(_refine_theta(p1, p2, None, 10), p1, p2, None))
     samples = torch.stack(samples)
     d = cov[0].diagonal().sqrt()
     frac = coverage((samples - samples.mean(0)) / d, torch.zeros(9, dtype=F.dtype), cov[0] / d / d[:, None], 0.75, rank=7)
@@ -213,6 +213,25 @@ def test_empty_batch():
     assert sp.e1.shape == (0, 3) and sp.cov_e1.shape == (0, 2, 2)
 
 
+@pytest.mark.parametrize("refine", [False, True])
+def test_zero_weights_drop_correspondences(refine):
+    """Padding with zero weight, at the origin or far away, gives the inliers' own F and cov_F:
+    the Hartley statistics count each point with w² (they had moved F by 2e-3 and R by 3.5°)."""
+    s = scene(30, seed=3)
+    g = torch.Generator().manual_seed(3)
+    p1, p2 = add_noise(s.points1, 1.0, generator=g)[None], add_noise(s.points2, 1.0, generator=g)[None]
+    w = 0.5 + torch.rand(1, 30, generator=g, dtype=torch.float64)
+    F0, C0 = fundamental_with_covariance(p1, p2, weights=w, refine=refine)
+    for pad in (torch.zeros(1, 10, 2, dtype=torch.float64), 1e4 + torch.randn(1, 10, 2, generator=g, dtype=torch.float64)):
+        q1, q2 = torch.cat([p1, pad], 1), torch.cat([p2, pad.flip(-1)], 1)
+        wq = torch.cat([w, torch.zeros(1, 10, dtype=torch.float64)], 1)
+        F, C = fundamental_with_covariance(q1, q2, weights=wq, refine=refine)
+        torch.testing.assert_close(F, F0, atol=1e-9 if refine else 1e-12, rtol=0)  # LM: to its convergence
+        # the padded points do not move F: their columns of dF/d(points) vanish
+        torch.testing.assert_close(C, C0, atol=(1e-7 if refine else 1e-10) * float(C0.abs().max()), rtol=0)
+        torch.testing.assert_close(fundamental_8point(q1, q2, wq), fundamental_8point(p1, p2, w), atol=1e-12, rtol=0)
+
+
 def test_degenerate_correspondences_are_refused():
     """Fewer than 8 distinct correspondences, too few non-zero weights, or coinciding points
     leave F undetermined: a clear error (they gave an arbitrary F with a tiny covariance)."""
@@ -229,6 +248,10 @@ def test_degenerate_correspondences_are_refused():
             call()
     with pytest.raises(ValueError, match="all points of an image coincide at batch index 0"):
         fundamental_8point(p1, torch.ones_like(p2))
+    same = p2.clone()
+    same[0, :8] = 5.0  # the eight points with weight coincide; the others do not count
+    with pytest.raises(ValueError, match="all points with non-zero weight of an image coincide at batch index 0"):
+        fundamental_8point(p1, same, torch.cat([torch.ones(1, 8), torch.zeros(1, 12)], 1).double())
     weights[0, 7] = 1  # eight non-zero weights suffice
     torch.testing.assert_close(fundamental_8point(p1, p2, weights)[0], s.F, atol=1e-9, rtol=0)
     with pytest.raises(TypeError, match="'weights' must be a tensor of dtype torch.float64, got list"):

@@ -16,9 +16,8 @@ Differences found in kornia's variants (checked against kornia 0.9.2, stated whe
   rank 2. They agree to rounding on noise-free *and* noisy data.
 - Weights mean different things. kornia weights the *squared* residuals (``Aᵀ W A``) and, from
   0.9, also the Hartley statistics (weighted centroid and mean distance); ours multiply the rows
-  of ``A`` (``Aᵀ W² A``) and leave the normalisation unweighted. So our ``weights=w`` is kornia's
-  ``weights=w**2`` for weights that leave the Hartley statistics unchanged, and the two differ
-  otherwise (for the same ``w`` in [0.2, 1.2], by 1e-5 to 3e-3 in the unit-norm F at 0.5-2 px).
+  of ``A`` (``Aᵀ W² A``) and weight the Hartley statistics by w². So our ``weights=w`` is
+  kornia's ``weights=w**2``, and a zero weight drops a correspondence in both.
 - kornia's ``decompose_essential_matrix`` differentiates through ``torch.linalg.svd`` when
   scripted (NaN at an exact essential matrix, where s_1 = s_2); unscripted, kornia 0.9.2
   substitutes basis-invariant derivatives and is finite (and correct). A kornia without that
@@ -154,32 +153,23 @@ def test_weighted_noise_free():
     torch.testing.assert_close(unit(KE.find_fundamental(p1, p2, w), F), F, atol=1e-9, rtol=0)
 
 
-def _weights_keeping_hartley_statistics(p1, p2, gen):
-    """Positive weights (N,) with the unweighted centroids and mean distances of both images, so
-    that kornia's weighted normalize_points is the unweighted one: 6 linear constraints."""
-    rows = []
-    for p in (p1, p2):
-        c = p.mean(0)
-        r = (p - c).norm(dim=-1)
-        rows += [p[:, 0] - c[0], p[:, 1] - c[1], r - r.mean()]
-    C = torch.stack(rows)
-    d = torch.randn(p1.shape[0], generator=gen, dtype=D)
-    d = d - C.T @ torch.linalg.solve(C @ C.T, C @ d)
-    return 1 + 0.9 * d / d.abs().max()
-
-
 @pytest.mark.parametrize("seed", range(3))
 def test_weighted_noisy_matches_with_squared_weights(seed):
-    """kornia's weights weight squared residuals, ours the residuals: ours(w) = kornia(w²) once the
-    weights leave the Hartley statistics alone (see the module docstring)."""
+    """kornia's weights weight squared residuals and the Hartley statistics, ours the residuals
+    and the statistics by w²: ours(w) = kornia(w²), zero weights included (see the module
+    docstring)."""
     s = scene(seed)
     p1, p2 = noisy(s, 1.0, seed=seed)
     gen = torch.Generator().manual_seed(seed)
-    wk = torch.stack([_weights_keeping_hartley_statistics(a, b, gen) for a, b in zip(p1, p2)])
-    F = fundamental_8point(p1, p2, wk.sqrt())
-    Fk = KE.find_fundamental(p1, p2, wk)
-    torch.testing.assert_close(unit(Fk, F), F, atol=1e-12, rtol=0)
-    # and the weights matter: they are not uniform, and the unweighted fit is elsewhere
+    w = 0.2 + torch.rand(p1.shape[:2], generator=gen, dtype=D)
+    w[:, :5] = 0  # five correspondences dropped
+    F = fundamental_8point(p1, p2, w)
+    for T, Tk in ((_normalizing_transform(p1, w), KE.normalize_points(p1, weights=w**2)[1]),
+                  (_normalizing_transform(p2, w), KE.normalize_points(p2, weights=w**2)[1])):
+        torch.testing.assert_close(T, Tk, rtol=1e-9, atol=0)
+    torch.testing.assert_close(unit(KE.find_fundamental(p1, p2, w**2), F), F, atol=1e-11, rtol=0)
+    torch.testing.assert_close(F, fundamental_8point(p1[:, 5:], p2[:, 5:], w[:, 5:]), atol=1e-14, rtol=0)
+    # and the weights matter: the unweighted fit is elsewhere
     assert float((unit(KE.find_fundamental(p1, p2), F) - F).abs().max()) > 1e-6
 
 

@@ -62,11 +62,12 @@ def _check_points(points1, points2, weights, op: str) -> None:
     # general position (not fewer distinct ones, not all on a line or in too few with weight)
     p1, p2, w = values_of(points1, points2, weights)  # aligned under vmap: they broadcast
     with torch.no_grad():
-        spread = (p1 - p1.mean(-2, keepdim=True)).abs().amax((-2, -1)).minimum(
-            (p2 - p2.mean(-2, keepdim=True)).abs().amax((-2, -1)))
+        # the Hartley normalisation divides by this spread (of the points with non-zero weight)
+        spread = _hartley_statistics(p1, w)[1].minimum(_hartley_statistics(p2, w)[1])
         flat = ~(spread > 0)
         if bool(flat.any()):
-            raise ValueError(f"{op}(): all points of an image coincide at batch index {first_bad(flat)}")
+            which = "all points" if w is None else "all points with non-zero weight"
+            raise ValueError(f"{op}(): {which} of an image coincide at batch index {first_bad(flat)}")
         # structural rank deficiency leaves s_8 at rounding level (about 0.01 eps s_1 here),
         # while genuine minimal float32 samples reach s_8 ~ 70 eps s_1
         S = torch.linalg.svdvals(_design(p1, p2, w)[0])
@@ -79,10 +80,25 @@ def _check_points(points1, points2, weights, op: str) -> None:
             )
 
 
-def _normalizing_transform(points: Tensor) -> Tensor:
-    """Hartley's T (..., 3, 3): centroid to the origin, mean distance √2."""
-    centroid = points.mean(-2)
-    spread = (points - centroid.unsqueeze(-2)).norm(dim=-1).mean(-1)
+def _hartley_statistics(points: Tensor, weights: Optional[Tensor]) -> Tuple[Tensor, Tensor]:
+    """The centroid (..., 2) and the mean distance from it (...) of points (..., N, 2), each
+    point counted with w², the weight of its squared residual in the design matrix (kornia's
+    ``normalize_points(weights=w²)``): a zero-weight correspondence has no influence. All
+    weights zero: unweighted (the design matrix is then zero, which the rank check refuses)."""
+    if weights is None:
+        centroid = points.mean(-2)
+        return centroid, (points - centroid.unsqueeze(-2)).norm(dim=-1).mean(-1)
+    w2 = weights * weights
+    total = w2.sum(-1, keepdim=True)
+    share = torch.where(total > 0, w2 / torch.where(total > 0, total, torch.ones_like(total)), 1.0 / w2.shape[-1])
+    centroid = (share.unsqueeze(-1) * points).sum(-2)
+    return centroid, (share * (points - centroid.unsqueeze(-2)).norm(dim=-1)).sum(-1)
+
+
+def _normalizing_transform(points: Tensor, weights: Optional[Tensor] = None) -> Tensor:
+    """Hartley's T (..., 3, 3): centroid to the origin, mean distance √2 (both weighted by w²
+    with ``weights``, see _hartley_statistics)."""
+    centroid, spread = _hartley_statistics(points, weights)
     # √2 as a tensor: under forward mode, torch gives a 0-dim float32 tensor times a Python
     # float a float64 tangent, which then meets float32 tensors (refine=True failed in float32)
     scale = torch.full_like(spread, 2.0**0.5) / spread
@@ -124,8 +140,9 @@ def fundamental_8point(points1: Tensor, points2: Tensor, weights: Optional[Tenso
         points1, points2: ``(B, N, 2)`` pixel correspondences, N ≥ 8.
         weights: optional ``(B, N)`` per-correspondence weights (e.g. from a network). They
             multiply the rows of the design matrix, so the algebraic residuals are weighted
-            by w² and the Hartley normalisation ignores them: kornia's ``find_fundamental(weights=w²)``
-            with unweighted normalisation.
+            by w², and the Hartley normalisation counts each point with w² too: kornia's
+            ``find_fundamental(weights=w²)``. A zero weight drops a correspondence (padding
+            or a mask) exactly, and the sign of a weight does not matter.
 
     Returns:
         ``F (B, 3, 3)`` with ``x2ᵀ F x1 ≈ 0``.
@@ -143,7 +160,7 @@ def fundamental_8point(points1: Tensor, points2: Tensor, weights: Optional[Tenso
 
 def _design(points1: Tensor, points2: Tensor, weights: Optional[Tensor]) -> Tuple[Tensor, Tensor, Tensor]:
     """The (weighted) design matrix A (..., N, 9) in Hartley-normalised coordinates, and T1, T2."""
-    T1, T2 = _normalizing_transform(points1), _normalizing_transform(points2)
+    T1, T2 = _normalizing_transform(points1, weights), _normalizing_transform(points2, weights)
     x1 = _homogeneous(points1) @ T1.mT
     x2 = _homogeneous(points2) @ T2.mT
     A = (x2.unsqueeze(-1) * x1.unsqueeze(-2)).flatten(-2)  # rows kron(x2, x1): x2ᵀ F x1 = A vec(F)
@@ -271,9 +288,9 @@ def _rank2(F: Tensor) -> Tensor:
     return (U * torch.cat([S[..., :2], torch.zeros_like(S[..., 2:])], -1).unsqueeze(-2)) @ Vh
 
 
-def _refined_F(theta: Tensor, p1: Tensor, p2: Tensor) -> Tensor:
+def _refined_F(theta: Tensor, p1: Tensor, p2: Tensor, w: Optional[Tensor]) -> Tensor:
     """F (9,) from θ, the rank-2 matrix in Hartley-normalised coordinates of (p1, p2)."""
-    T1, T2 = _normalizing_transform(p1), _normalizing_transform(p2)
+    T1, T2 = _normalizing_transform(p1, w), _normalizing_transform(p2, w)
     return normalize_fundamental(T2.mT @ _rank2(theta.reshape(3, 3)) @ T1).flatten()
 
 
@@ -287,7 +304,7 @@ def _sampson_distances(F: Tensor, p1: Tensor, p2: Tensor) -> Tensor:
 
 def _sampson(theta: Tensor, p1: Tensor, p2: Tensor, w: Optional[Tensor]) -> Tensor:
     """(Weighted) Sampson distances of the refined F of θ."""
-    r = _sampson_distances(_refined_F(theta, p1, p2).reshape(3, 3), p1, p2)
+    r = _sampson_distances(_refined_F(theta, p1, p2, w).reshape(3, 3), p1, p2)
     return r if w is None else r * w
 
 
@@ -295,7 +312,7 @@ def _refine_theta(p1: Tensor, p2: Tensor, w: Optional[Tensor], iterations: int) 
     """θ minimising the squared Sampson distances, by LM from the 8-point estimate (|θ| = 1)."""
     with torch.no_grad():
         F0 = fundamental_8point(p1[None], p2[None], None if w is None else w[None])[0]
-        T1, T2 = _normalizing_transform(p1), _normalizing_transform(p2)
+        T1, T2 = _normalizing_transform(p1, w), _normalizing_transform(p2, w)
         theta = torch.linalg.solve(T2.mT, torch.linalg.solve(T1.mT, F0.mT).mT).flatten()  # T2⁻ᵀ F0 T1⁻¹
         theta = theta / theta.norm()
         lam = 1e-3
@@ -330,10 +347,10 @@ def _refined_with_jacobian(p1: Tensor, p2: Tensor, w: Optional[Tensor], iteratio
     # H has rank 7: its two gauge eigenvalues are rounding, ~1e-7 of the largest in float32
     rtol = 1e-9 if H.dtype == torch.float64 else 1e-5
     dtheta = -torch.linalg.pinv(H, hermitian=True, rtol=rtol) @ torch.cat([G1.reshape(9, -1), G2.reshape(9, -1)], 1)
-    JF_theta = torch.func.jacrev(_refined_F)(theta, p1, p2)
-    JF_1, JF_2 = torch.func.jacrev(_refined_F, argnums=(1, 2))(theta, p1, p2)
+    JF_theta = torch.func.jacrev(_refined_F)(theta, p1, p2, w)
+    JF_1, JF_2 = torch.func.jacrev(_refined_F, argnums=(1, 2))(theta, p1, p2, w)
     J = JF_theta @ dtheta + torch.cat([JF_1.reshape(9, -1), JF_2.reshape(9, -1)], 1)
-    return _refined_F(theta, p1, p2).reshape(3, 3).detach(), J.reshape(9, 4 * N)
+    return _refined_F(theta, p1, p2, w).reshape(3, 3).detach(), J.reshape(9, 4 * N)
 
 
 class Epipoles(NamedTuple):
@@ -402,9 +419,11 @@ def _check_F(F: Tensor, cov_F: Tensor, op: str, names=("F", "cov_F")) -> None:
     check_nonzero(F, names[0], op)
 
 
-def _check_rank2(F: Tensor, op: str) -> None:
-    """The epipoles need F's rank-2 part: s_2 well above rounding relative to s_1, and (for an F
-    of full rank, whose epipoles are the least-squares null vectors) s_3 apart from s_2."""
+def _check_rank2(F: Tensor, op: str, *, consequence: str = "its epipoles are not defined", ties: bool = True,
+                 name: str = "F") -> None:
+    """F's rank-2 part must be defined: s_2 well above rounding relative to s_1, and, with
+    ``ties`` (the epipoles of an F of full rank are its least-squares null vectors), s_3 apart
+    from s_2. ``consequence``: what the error message says is lost."""
     if F.shape[0] == 0:
         return
     # Pixel-coordinate F has s_2 / s_1 down to ~1e-7 (K's scale: 1/f²), a rank-1 F ~eps: the
@@ -417,11 +436,11 @@ def _check_rank2(F: Tensor, op: str) -> None:
     rounding = 16 * torch.finfo(F.dtype).eps * S[..., 0]
     low = ~(S[..., 1] > rounding)
     if bool(low.any()):
-        raise ValueError(f"{op}(): argument 'F' has rank below 2 at batch index {first_bad(low)} (singular values "
-                         f"{[float(x) for x in S[tuple(low.nonzero()[0])]]}): its epipoles are not defined")
+        raise ValueError(f"{op}(): argument '{name}' has rank below 2 at batch index {first_bad(low)} (singular values "
+                         f"{[float(x) for x in S[tuple(low.nonzero()[0])]]}): {consequence}")
     tied = ~(S[..., 1] - S[..., 2] > rounding)  # e.g. F = I: no null direction stands out
-    if bool(tied.any()):
-        raise ValueError(f"{op}(): argument 'F' has equal second and third singular values at batch index "
+    if ties and bool(tied.any()):
+        raise ValueError(f"{op}(): argument '{name}' has equal second and third singular values at batch index "
                          f"{first_bad(tied)} (singular values {[float(x) for x in S[tuple(tied.nonzero()[0])]]}, of F "
                          "with rows and columns scaled): its epipoles are not defined; a fundamental matrix has rank 2")
 
