@@ -1,5 +1,6 @@
 """The experiments CLI in a tiny mode: files written, numbers in range."""
 import csv
+import os
 
 import pytest
 
@@ -111,6 +112,27 @@ def test_bad_sigmas_rejected_up_front(no_runs, capsys, tmp_path, argv, message):
     assert exit_info.value.code == 2 and no_runs == []
     err = capsys.readouterr().err
     assert "argument --sigmas" in err and message in err, err
+
+
+def test_out_must_be_writable(no_runs, capsys, tmp_path, monkeypatch):
+    """An existing folder that cannot be written is refused before the run (the run used to go
+    ahead and die with a traceback at its first file). chmod does not bind root, so as root a
+    refusing TemporaryFile stands in for the read-only folder."""
+    folder = tmp_path / "read-only"
+    folder.mkdir()
+    folder.chmod(0o555)
+    if os.geteuid() == 0:
+        def refuse(*args, **kwargs):
+            raise PermissionError(13, "Permission denied")
+        monkeypatch.setattr(cli.tempfile, "TemporaryFile", refuse)
+    try:
+        with pytest.raises(SystemExit) as exit_info:
+            main(["epipoles", "--no-progress", "--out", str(folder)])
+    finally:
+        folder.chmod(0o755)
+    assert exit_info.value.code == 2 and no_runs == []
+    assert f"argument --out: cannot write to {str(folder)!r}: Permission denied" in capsys.readouterr().err
+    assert list(folder.iterdir()) == []
 
 
 def test_out_must_be_a_folder(no_runs, capsys, tmp_path):

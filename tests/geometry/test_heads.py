@@ -136,5 +136,8 @@ def test_head_constructors_check_their_arguments():
         RelativePoseCovarianceHead(K, K * float("nan"))
     with pytest.raises(ValueError, match=r"EpipoleCovarianceHead\(\): argument 'sigma' must be finite and >= 0, got -1.0"):
         EpipoleCovarianceHead(-1.0)
+    for make in (FundamentalCovarianceHead, EpipoleCovarianceHead, lambda sigma: RelativePoseCovarianceHead(K, K, sigma)):
+        with pytest.raises(TypeError, match=r"argument 'sigma' must be a number \(a fixed noise level\), got a tensor that requires grad"):
+            make(torch.tensor(0.5, requires_grad=True))  # float() had detached it with a warning only
     with pytest.raises(ValueError, match=r"RelativePoseCovarianceHead\(\): argument 'sigma'"):
         RelativePoseCovarianceHead(K, K, sigma=float("inf"))

@@ -120,6 +120,11 @@ def test_bad_input():
         kruppa_residuals(torch.eye(3), torch.eye(3))
     with pytest.raises(ValueError, match="'K'"):
         kruppa_residuals(F, torch.eye(4))
+    rank1 = torch.outer(torch.tensor([1.0, 2, 3]), torch.tensor([0.5, -1, 2])).double()
+    with pytest.raises(ValueError, match="'F' has rank below 2 at batch index 1"):  # it had given finite residuals
+        kruppa_residuals(torch.stack([three_fs()[0], rank1]), make_scene().K1)
+    with pytest.raises(ValueError, match=r"'Fs' has rank below 2 at batch index \(0, 1\)"):
+        self_calibrate(torch.stack([three_fs()[0], rank1])[None], image_size=(640, 480))
     with pytest.raises(ValueError, match="argument 'K' must be finite and invertible"):
         make_scene(K=torch.zeros(3, 3))
     with pytest.raises(ValueError, match="argument 'K' must be finite and invertible"):

@@ -308,6 +308,8 @@ def test_bad_input():
         essential_from_fundamental_with_covariance(E, C, s.K1, torch.eye(4))
     with pytest.raises(ValueError, match="'cov_F' has non-finite"):
         essential_from_fundamental_with_covariance(E, C * float("nan"), s.K1, s.K2)
+    with pytest.raises(ValueError, match="'F' has rank below 2 at batch index 0"):  # it had given a rank-1 E
+        essential_from_fundamental_with_covariance(rank1, C, s.K1, s.K2)
 
 
 def test_intrinsics_are_checked():

@@ -131,3 +131,14 @@ def test_tensor_and_numpy_arguments():
     assert s.image_size == (640, 480) and all(type(v) is int for v in s.image_size)
     noisy = add_noise(torch.zeros(3, 2, dtype=D), torch.tensor(0.5), generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(noisy, add_noise(torch.zeros(3, 2, dtype=D), 0.5, generator=torch.Generator().manual_seed(0)))
+
+
+def test_add_noise_follows_the_points_device():
+    """The noise is drawn on the generator's device and added on the points' (it was drawn on
+    the CPU always, so points elsewhere failed; the meta device stands in for a GPU)."""
+    points = torch.zeros(5, 2, dtype=D, device="meta")
+    assert add_noise(points, 1.0, generator=torch.Generator().manual_seed(0)).device.type == "meta"
+    assert add_noise(points, 1.0, n_samples=3).shape == (3, 5, 2)
+    cpu = add_noise(torch.zeros(5, 2, dtype=D), 1.0, generator=torch.Generator().manual_seed(0))
+    again = add_noise(torch.zeros(5, 2, dtype=D), 1.0, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(cpu, again) and bool((cpu != 0).all())

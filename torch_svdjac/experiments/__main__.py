@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -92,6 +93,11 @@ def main(argv=None) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         parser.error(f"argument --out: cannot create {str(args.out)!r}: {e.strerror or e}")
+    try:  # before the experiments run, not at their first file (minutes later, with a traceback)
+        with tempfile.TemporaryFile(dir=args.out):
+            pass
+    except OSError as e:
+        parser.error(f"argument --out: cannot write to {str(args.out)!r}: {e.strerror or e}")
     progress = _progress(not args.no_progress)
     start = time.perf_counter()
     sections, timings = [], []

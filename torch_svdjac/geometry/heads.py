@@ -24,12 +24,23 @@ from .pose import RelativePose, essential_from_fundamental_with_covariance, moti
 __all__ = ["EpipoleCovarianceHead", "FundamentalCovarianceHead", "RelativePoseCovarianceHead"]
 
 
+def _fixed_sigma(sigma, op: str) -> float:
+    """A head's sigma: a checked number. A tensor that requires grad is refused (float() would
+    detach it silently)."""
+    if isinstance(sigma, Tensor) and sigma.requires_grad:
+        raise TypeError(f"{op}(): argument 'sigma' must be a number (a fixed noise level), got a tensor that "
+                        "requires grad; for a learned sigma call fundamental_with_covariance(sigma=...)")
+    return float(_check_sigma(sigma, op))
+
+
 class FundamentalCovarianceHead(nn.Module):
     """``(points1, points2 (B, N, 2), weights (B, N) | None) -> (F (B, 3, 3), cov_F (B, 9, 9))``
     by the weighted normalised 8-point algorithm (see :func:`fundamental_with_covariance`).
 
     Args:
-        sigma: pixel noise std of the covariance model.
+        sigma: pixel noise std of the covariance model: a fixed number, like ``nn.Dropout``'s
+            ``p`` (not in the ``state_dict``). A tensor that requires grad is refused; for a
+            learned noise level pass it to :func:`fundamental_with_covariance` at each call.
 
     Example:
         >>> from torch_svdjac.geometry import make_scene
@@ -41,7 +52,7 @@ class FundamentalCovarianceHead(nn.Module):
 
     def __init__(self, sigma: float = 1.0):
         super().__init__()
-        self.sigma = float(_check_sigma(sigma, type(self).__name__))
+        self.sigma = _fixed_sigma(sigma, type(self).__name__)
 
     def forward(self, points1: Tensor, points2: Tensor, weights: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
         return fundamental_with_covariance(points1, points2, sigma=self.sigma, weights=weights)
@@ -59,7 +70,7 @@ class EpipoleCovarianceHead(nn.Module):
 
     def __init__(self, sigma: float = 1.0):
         super().__init__()
-        self.fundamental = FundamentalCovarianceHead(_check_sigma(sigma, type(self).__name__))
+        self.fundamental = FundamentalCovarianceHead(_fixed_sigma(sigma, type(self).__name__))
 
     def forward(self, points1: Tensor, points2: Tensor, weights: Optional[Tensor] = None) -> Epipoles:
         return epipoles_with_covariance(*self.fundamental(points1, points2, weights))
@@ -75,7 +86,7 @@ class RelativePoseCovarianceHead(nn.Module):
         op = type(self).__name__
         for name, K in (("K1", K1), ("K2", K2)):
             check_intrinsics(K, name, op)
-        self.fundamental = FundamentalCovarianceHead(_check_sigma(sigma, op))
+        self.fundamental = FundamentalCovarianceHead(_fixed_sigma(sigma, op))
         self.register_buffer("K1", K1.clone())
         self.register_buffer("K2", K2.clone())
 

@@ -27,6 +27,7 @@ from ._checks import empty as _empty
 from ._checks import check_nonzero as _check_nonzero
 from ._checks import first_bad as _first_bad
 from ._checks import mapped_by_vmap
+from .epipolar import _check_rank2
 
 __all__ = ["kruppa_residuals", "self_calibrate"]
 
@@ -69,8 +70,8 @@ def kruppa_residuals(F: Tensor, K: Tensor) -> Tensor:
 
     Raises:
         TypeError: ``F`` or ``K`` is not a float32 or float64 tensor, or their dtypes differ.
-        ValueError: a wrong shape; non-finite entries; an F or K that is zero, or a K that is
-            singular (the message names the argument and the batch index).
+        ValueError: a wrong shape; non-finite entries; an F or K that is zero, an F of rank
+            below 2, or a K that is singular (the message names the argument and the batch index).
 
     Example:
         >>> from torch_svdjac.geometry import make_scene
@@ -91,6 +92,7 @@ def kruppa_residuals(F: Tensor, K: Tensor) -> Tensor:
     _check_finite(K, "K", op, K.dim() - 2)
     F_scale = _check_nonzero(F, "F", op)
     K_scale = _check_nonzero(K, "K", op)
+    _check_rank2(F, op, ties=False, consequence="the Kruppa equations need its two non-zero singular values")
     # The residuals are invariant to the scales of F and K: dividing by the (detached) max-abs
     # entries changes neither them nor their derivatives, and keeps |F| and K Kᵀ from under- or
     # overflowing (F ~ 1e-300, K ~ 1e200).
@@ -127,7 +129,7 @@ def self_calibrate(
     Raises:
         TypeError: a tensor argument that is not a float32 or float64 tensor, ``cov_Fs`` of another
             dtype than ``Fs``, ``image_size`` not a pair of numbers, ``iterations`` not an int.
-        ValueError: a wrong shape, non-finite ``Fs``, ``cov_Fs`` or ``init``, a zero F, a
+        ValueError: a wrong shape, non-finite ``Fs``, ``cov_Fs`` or ``init``, a zero F or one of rank below 2, a
             non-positive ``image_size`` or starting focal length, negative ``iterations``,
             residuals that are not finite at the start (a degenerate F), or (float64) Fs whose
             residuals do not determine K at the start (pure translations, a repeated F).
@@ -158,6 +160,7 @@ def self_calibrate(
             raise TypeError(f"{op}(): arguments 'Fs' ({Fs.dtype}) and 'cov_Fs' ({cov_Fs.dtype}) must have the same dtype")
     _check_finite(Fs, "Fs", op, 2)
     _check_nonzero(Fs, "Fs", op)
+    _check_rank2(Fs, op, ties=False, name="Fs", consequence="the Kruppa equations need its two non-zero singular values")
     if cov_Fs is not None:
         _check_finite(cov_Fs, "cov_Fs", op, 2)
     if (not isinstance(image_size, (tuple, list)) or len(image_size) != 2

@@ -18,7 +18,7 @@ from ._checks import check_finite as _check_finite
 from ._checks import check_float, check_invertible, first_bad, values
 from ._checks import eager_under_compile as _eager_under_compile
 from ._checks import empty as _empty
-from .epipolar import _check_F, normalize_fundamental
+from .epipolar import _check_F, _check_rank2, normalize_fundamental
 from .scenes import skew
 
 __all__ = [
@@ -60,6 +60,10 @@ def essential_from_fundamental_with_covariance(F: Tensor, cov_F: Tensor, K1: Ten
     Returns:
         ``E (B, 3, 3)`` and ``cov_E (B, 9, 9)``.
 
+    Raises:
+        ValueError: wrong shapes, non-finite or zero F, an F of rank below 2, singular K1 or K2
+            (the message names the argument and the batch index).
+
     Example:
         >>> from torch_svdjac.geometry import make_scene, fundamental_with_covariance
         >>> s = make_scene(n_points=20)
@@ -69,6 +73,8 @@ def essential_from_fundamental_with_covariance(F: Tensor, cov_F: Tensor, K1: Ten
         [1.0, 1.0, 0.0]
     """
     _check_F(F, cov_F, "essential_from_fundamental_with_covariance")
+    _check_rank2(F, "essential_from_fundamental_with_covariance", ties=False,
+                 consequence="E = K2ᵀ F K1 then has rank below 2, which no relative pose gives")
     K1, K2 = (_check_K(K, name, F, "essential_from_fundamental_with_covariance") for name, K in (("K1", K1), ("K2", K2)))
     Fflat = F.flatten(-2)
     E = torch.func.vmap(_essential)(Fflat, K1, K2)
