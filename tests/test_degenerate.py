@@ -160,3 +160,28 @@ def test_rotation_gradient_float32_batched(gen):
         rotation_from_essential(Ui, Vhi).sum().backward()
         torch.testing.assert_close(E.grad[i], Ei.grad, rtol=0, atol=1e-5)
     assert float(E.grad.abs().max()) > 0.1
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_reconstruction_at_a_repeated_value_misses_the_split_direction(seed):
+    """What the README says the truncation does to U f(S) Vᵀ at a repeated σ: the gradient of
+    <U S Vᵀ, G> (exactly G, since U S Vᵀ = A) misses the off-diagonal symmetric part of Uᵀ G V
+    inside the cluster, and only that; for a projector onto the cluster it is exact."""
+    gen = torch.Generator().manual_seed(seed)
+    A = with_spectrum(gen, [2.0, 2.0, 1.0], 3, 3)
+    G = torch.randn(3, 3, generator=gen, dtype=torch.float64)
+    X = A.clone().requires_grad_()
+    U, S, Vh = torch_svdjac.svd(X)
+    (g,) = torch.autograd.grad(((U * S) @ Vh * G).sum(), X)
+    J = U.detach().mT @ G @ Vh.detach().mT
+    split = 0.5 * (J[0, 1] + J[1, 0])
+    missed = split * (torch.outer(U[:, 0], Vh[1]) + torch.outer(U[:, 1], Vh[0])).detach()
+    torch.testing.assert_close(g, G - missed, atol=1e-12, rtol=0)
+    assert abs(float(split)) > 1e-3  # the draw has such a part: the gradient is not G
+    def projector(U, S, Vh):
+        return (U[:, :2] @ U[:, :2].mT * G).sum()
+
+    (gp,) = torch.autograd.grad(projector(*torch_svdjac.svd(X)), X)
+    for dA in (torch.randn(3, 3, generator=gen, dtype=torch.float64), missed / split):  # the split direction too
+        fd = aligned_central_difference(projector, torch_svdjac.svd, A, dA)
+        torch.testing.assert_close((gp * dA).sum(), fd, atol=1e-7, rtol=0)
