@@ -9,14 +9,32 @@
 
 namespace svdjac {
 
+namespace {
+// s_max in [low, high]: 1/(8 K eps s_max) and 2 s_max stay far inside the range.
+template <typename T>
+constexpr T kUnscaledLow = T(0);
+template <>
+constexpr double kUnscaledLow<double> = 0x1p-500;
+template <>
+constexpr float kUnscaledLow<float> = 0x1p-60f;
+template <typename T>
+constexpr T kUnscaledHigh = T(0);
+template <>
+constexpr double kUnscaledHigh<double> = 0x1p500;
+template <>
+constexpr float kUnscaledHigh<float> = 0x1p60f;
+}  // namespace
+
 template <typename T>
 T scalar_coupling(const T* S, int K, const double* tol, T* E, T* F, T* Sinv) {
   const double eps = std::numeric_limits<T>::epsilon();
   const double tau = tol ? *tol : (K > 0 ? 8.0 * K * eps * static_cast<double>(S[0]) : 0.0);
   // c = 2^e with s_max in [c, 2c), clamped so that c and 1/c are normal numbers: scaling by c
-  // is exact, and the scaled s_k lie in [0, 2) (below 4 at the clamp).
+  // is exact, and the scaled s_k lie in [0, 2) (below 4 at the clamp). Between the bounds
+  // below no coupling can overflow with the default tolerance, and c = 1 (no libm calls:
+  // they cost 3-6 % of a 3x3 backward).
   T c = T(1);
-  if (K > 0 && S[0] > T(0) && std::isfinite(S[0])) {
+  if (K > 0 && S[0] > T(0) && std::isfinite(S[0]) && !(S[0] >= kUnscaledLow<T> && S[0] <= kUnscaledHigh<T>)) {
     int e = 0;
     std::frexp(S[0], &e);
     const int limit = std::numeric_limits<T>::max_exponent - 2;
