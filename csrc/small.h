@@ -50,12 +50,15 @@ template <typename T>
 void normalize_signs(T* U, T* Vh, int64_t M, int64_t N, int64_t ku, int64_t kv);
 
 // E, F (K x K, row-major) and Sinv of DESIGN.md D2/D3 with the tolerance of D8 (tol ==
-// nullptr: the default 8 K eps s_max), in units of a power of two c near s_max:
-// E[k][l] = c/(s_l - s_k), F[k][l] = c/(s_l + s_k), Sinv[k] = c/s_k. Returns 1/c. Scaled, they
-// stay finite at any scale (1/(s_l - s_k) itself overflows for a gap above the tolerance when
-// s_max is below ~1e-294 in double, ~1e-32 in float, and s_l + s_k can overflow near the top of
-// the range): a caller forms its product with them first and multiplies by 1/c after, which
-// in the normal range gives the same bits as the unscaled product.
+// nullptr: the default 8 K eps s_max), in units of a power of two c: E[k][l] = c/(s_l - s_k),
+// F[k][l] = c/(s_l + s_k), Sinv[k] = c/s_k. Returns 1/c. c = 1 for s_max in [2^-500, 2^500]
+// (float: [2^-60, 2^60]); outside, c is the power of two just below s_max (unless a tolerance
+// below c * min(T) leaves c = 1), so that the couplings stay finite: 1/(s_l - s_k) itself
+// overflows for a gap above the tolerance when s_max is below ~1e-294 in double, ~1e-32 in
+// float, and s_l + s_k overflows near the top of the range. Callers multiply by 1/c after
+// forming a product with a coupling (backward), or scale the tangent's P by it first (JVP,
+// where P grows with the matrix; that loses precision only for tangents below min(T) * s_max).
+// In the normal range either order gives the bits of the unscaled product.
 template <typename T>
 T scalar_coupling(const T* S, int K, const double* tol, T* E, T* F, T* Sinv);
 

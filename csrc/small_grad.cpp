@@ -31,7 +31,7 @@ T scalar_coupling(const T* S, int K, const double* tol, T* E, T* F, T* Sinv) {
   const double tau = tol ? *tol : (K > 0 ? 8.0 * K * eps * static_cast<double>(S[0]) : 0.0);
   // c = 2^e with s_max in [c, 2c), clamped so that c and 1/c are normal numbers: scaling by c
   // is exact, and the scaled s_k lie in [0, 2) (below 4 at the clamp). Between the bounds
-  // below no coupling can overflow with the default tolerance, and c = 1 (no libm calls:
+  // above no coupling can overflow with the default tolerance, and c = 1 (no libm calls:
   // they cost 3-6 % of a 3x3 backward).
   T c = T(1);
   if (K > 0 && S[0] > T(0) && std::isfinite(S[0]) && !(S[0] >= kUnscaledLow<T> && S[0] <= kUnscaledHigh<T>)) {
@@ -39,6 +39,9 @@ T scalar_coupling(const T* S, int K, const double* tol, T* E, T* F, T* Sinv) {
     std::frexp(S[0], &e);
     const int limit = std::numeric_limits<T>::max_exponent - 2;
     c = std::ldexp(T(1), std::clamp(e - 1, -limit, limit));
+    // For c > 1 the scaled s_k shrink: under a tolerance below c * min (a user's, e.g. 0), a
+    // non-zero s_k could underflow to 0 and its reciprocal overflow. Unscaled then.
+    if (c > T(1) && tau / static_cast<double>(c) < static_cast<double>(std::numeric_limits<T>::min())) c = T(1);
   }
   const T inv = T(1) / c;
   for (int k = 0; k < K; ++k) {

@@ -33,16 +33,38 @@ def third_vector_loss(U, S, Vh, G1, G2):
     return (u @ G1 @ u + v @ G2 @ v).sum()
 
 
-@pytest.mark.parametrize("n", [3, 10])
+def spectrum_rect(gen, m, n, gap, dtype):
+    """An m x n matrix with the spectrum of spectrum_matrix (min(m, n) values)."""
+    k = min(m, n)
+    Q1 = torch.linalg.qr(torch.randn(m, k, generator=gen, dtype=torch.float64))[0]
+    Q2 = torch.linalg.qr(torch.randn(n, k, generator=gen, dtype=torch.float64))[0]
+    s = torch.linspace(0.6, 0.1, k, dtype=torch.float64)
+    s[0], s[1] = 1.0, 1.0 - gap
+    return (Q1 * s @ Q2.mT).to(dtype)
+
+
+SHAPES = [(3, 3), (10, 10), (5, 3), (3, 6), (12, 9)]  # fused and LAPACK paths, and D3 (tall, wide)
+
+
+@pytest.mark.parametrize("full_matrices", [False, True])
+@pytest.mark.parametrize("shape", SHAPES)
 @pytest.mark.parametrize("dtype, c, gap", TINY)
-def test_backward_at_tiny_scale_is_the_scaled_gradient(gen, n, dtype, c, gap):
-    A = spectrum_matrix(gen, n, gap, dtype)
-    G1 = torch.randn(n, n, generator=gen, dtype=dtype)
+def test_backward_at_tiny_scale_is_the_scaled_gradient(gen, shape, full_matrices, dtype, c, gap):
+    m, n = shape
+    A = spectrum_rect(gen, m, n, gap, dtype)
+    G1 = torch.randn(m, m, generator=gen, dtype=dtype)
     G2 = torch.randn(n, n, generator=gen, dtype=dtype)
+    G3 = torch.randn(m, n, generator=gen, dtype=dtype)
 
     def grad_at(X):
         X = X.clone().requires_grad_()
-        return torch.autograd.grad(third_vector_loss(*torch_svdjac.svd(X), G1, G2), X)[0]
+        U, S, Vh = torch_svdjac.svd(X, full_matrices)
+        loss = third_vector_loss(U, S, Vh, G1, G2)
+        if full_matrices and m != n:  # the complement, through its projector (D6)
+            loss = loss + (U[:, n:] @ U[:, n:].mT * G1).sum() + (Vh[m:].mT @ Vh[m:] * G2).sum()
+        if m != n:  # the S+ term of D3: the polar factor's u_3 v_3^T part, scaled by nothing
+            loss = loss + (torch.outer(U[:, 2], Vh[2]) * G3).sum()
+        return torch.autograd.grad(loss, X)[0]
 
     g1, gc = grad_at(A), grad_at(A * c)
     assert gc.isfinite().all()  # entries up to ~1/c: large, but finite
@@ -75,6 +97,47 @@ def test_jacobian_columns_of_separated_vectors_at_tiny_scale(gen, n, dtype, c, g
         assert dU[:, 2:].isfinite().all()
         scale = J1.dU[:, 2:].abs().max().item()
         torch.testing.assert_close(dU[:, 2:] * c, J1.dU[:, 2:], rtol=RTOL[dtype], atol=RTOL[dtype] * scale)
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+@pytest.mark.parametrize("dtype, c, gap", TINY)
+def test_jvp_at_tiny_scale_is_the_scaled_jvp(gen, shape, dtype, c, gap):
+    """jvp(cA, c dA) = (dU, c dS, dVh) of jvp(A, dA), for the columns of the separated s_3..."""
+    m, n = shape
+    A = spectrum_rect(gen, m, n, gap, dtype)
+    dA = torch.randn(m, n, generator=gen, dtype=dtype)
+
+    def jvp(X, T):
+        return torch.func.jvp(lambda Y: tuple(torch_svdjac.svd(Y)), (X,), (T,))[1]
+
+    (dU1, dS1, dVh1), (dUc, dSc, dVhc) = jvp(A, dA), jvp(A * c, dA * c)
+    for got, want in ((dUc[:, 2:], dU1[:, 2:]), (dSc[2:] / c, dS1[2:]), (dVhc[2:], dVh1[2:])):
+        assert got.isfinite().all()
+        torch.testing.assert_close(got, want, rtol=RTOL[dtype], atol=RTOL[dtype] * want.abs().max().item())
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_zero_tolerance_at_the_top_of_the_range(dtype):
+    """degenerate_tol = 0 with s_max far above the unscaled window and s_2, s_3 so small that
+    scaled by s_max they underflow (their reciprocals would overflow, and the backward was NaN
+    in a first version of the scaling); such a tolerance keeps the couplings unscaled. Factors
+    of a diagonal matrix, so the answers are known exactly."""
+    top, low = (2.0**1000, 2.0**-100) if dtype == torch.float64 else (2.0**110, 2.0**-60)
+    s2, s3 = low, low / 2
+    S = torch.tensor([top, s2, s3], dtype=dtype)
+    U, Vh = torch.eye(4, 3, dtype=dtype), torch.eye(3, dtype=dtype)
+    gU = torch.zeros(4, 3, dtype=dtype)
+    gU[3, 2] = 1.0  # through S+ (D3): dL/dA[3, 2] = 1/s_3
+    gU2 = torch.zeros(4, 3, dtype=dtype)
+    gU2[1, 2] = 1.0  # through E, F of the pair (s_2, s_3)
+    for backward in (torch.ops.svdjac.svd_backward, reference.svd_backward):
+        g = backward(gU, None, None, U, S, Vh, False, 0.0)
+        assert float(g[3, 2]) == 1 / s3 and g.isfinite().all()
+        g2 = backward(gU2, None, None, U, S, Vh, False, 0.0)
+        assert g2.isfinite().all()
+        d = s3 * s3 - s2 * s2  # gP_kl = (J_kl - J_lk)(E_kl + F_kl) / 2 with J = e_1 e_2^T
+        want = torch.tensor([[0.0, s3 / d], [s2 / d, 0.0]], dtype=torch.float64)
+        torch.testing.assert_close(g2[1:3, 1:3].double(), want, rtol=1e-6, atol=0)
 
 
 # (dtype, c): s_max·c just under max(dtype), so P_kk + P_kk overflows for dA = A.

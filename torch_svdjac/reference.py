@@ -17,10 +17,13 @@ DEFAULT_TOL_FACTOR = 8.0
 
 
 class Coupling(NamedTuple):
-    """E, F and S+ in units of ``inv`` = 1/c, for c a power of two near s_max: E·inv and so on
-    are the true values, but 1/(s_l - s_k) itself overflows for a gap above the tolerance when
-    s_max is tiny (below ~1e-294 in float64). Form products with E, F, Sinv first and multiply
-    by ``inv`` after, as the C++ kernels do (in the normal range that gives the same values)."""
+    """E, F and S+ in units of ``inv`` = 1/c, c a power of two chosen as in the C++ kernels
+    (csrc/small.h): 1 for s_max in [2^-500, 2^500] (float32: [2^-60, 2^60]), else the power of
+    two just below s_max. E·inv and so on are the true values, but outside that window
+    1/(s_l - s_k) itself can overflow (for a gap above the tolerance when s_max is below ~1e-294
+    in float64) and s_l + s_k too (near the top of the range). Form products with E, F, Sinv
+    first and multiply by ``inv`` after (the JVP scales its P by ``inv`` first), as the kernels
+    do."""
 
     E: Tensor  # (..., K, K): c/(s_l - s_k), 0 where |s_l - s_k| <= tau and on the diagonal
     F: Tensor  # (..., K, K): c/(s_l + s_k), 0 where s_l + s_k <= tau and on the diagonal
@@ -37,19 +40,24 @@ def default_tol(S: Tensor) -> Tensor:
 
 
 def coupling(S: Tensor, tol: Optional[float] = None) -> Coupling:
-    """The coupling matrices E, F and the pseudo-inverse S+ of DESIGN.md D2/D3/D8."""
+    """The coupling matrices E, F and the pseudo-inverse S+ of DESIGN.md D2/D3/D8, in the units
+    of ``Coupling.inv`` (1 for s_max between 2^-500 and 2^500)."""
     K = S.shape[-1]
     if tol is None:
         tau = default_tol(S)
     else:
         tau = torch.full((*S.shape[:-1], 1), float(tol), dtype=S.dtype, device=S.device)
-    # c = 2^e with s_max in [c, 2c), clamped so that c and 1/c are normal (scaling is exact);
-    # detached, like tau.
+    # c = 2^e with s_max in [c, 2c), clamped so that c and 1/c are normal (scaling is exact),
+    # only outside the window where nothing overflows, and not where a tolerance below c·tiny
+    # (a user's) would let a non-zero s_k underflow when scaled down; detached, like tau.
     smax = S[..., :1].detach() if K else S.new_zeros((*S.shape[:-1], 1))
-    limit = int(math.log2(torch.finfo(S.dtype).max)) - 1
+    finfo = torch.finfo(S.dtype)
+    limit = math.frexp(finfo.max)[1] - 2  # C++'s max_exponent - 2: 1022 for float64, 126 for float32
+    window = 2.0 ** (500 if S.dtype == torch.float64 else 60)
     exponent = (torch.frexp(smax).exponent - 1).clamp(-limit, limit)
-    ordinary = (smax > 0) & smax.isfinite()
-    inv = torch.where(ordinary, torch.ldexp(torch.ones_like(smax), -exponent), torch.ones_like(smax))
+    inv = torch.ldexp(torch.ones_like(smax), -exponent)
+    keep = (smax > 0) & smax.isfinite() & ((smax < 1 / window) | (smax > window)) & ((inv >= 1) | (tau * inv >= finfo.tiny))
+    inv = torch.where(keep, inv, torch.ones_like(smax))
     sk, sl = S.unsqueeze(-1), S.unsqueeze(-2)
     offdiag = ~torch.eye(K, dtype=torch.bool, device=S.device)
     tau2 = tau.unsqueeze(-1)

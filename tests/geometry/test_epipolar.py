@@ -249,9 +249,11 @@ def test_degenerate_correspondences_are_refused():
     with pytest.raises(ValueError, match="all points of an image coincide at batch index 0"):
         fundamental_8point(p1, torch.ones_like(p2))
     same = p2.clone()
-    same[0, :8] = 5.0  # the eight points with weight coincide; the others do not count
-    with pytest.raises(ValueError, match="all points with non-zero weight of an image coincide at batch index 0"):
-        fundamental_8point(p1, same, torch.cat([torch.ones(1, 8), torch.zeros(1, 12)], 1).double())
+    same[0, :8] = 0.1  # the eight points with weight coincide; the others do not count
+    # the second weights leave the weighted centroid 4e-17 off the points (rounding): still coinciding
+    for w in (torch.ones(1, 8), torch.rand(1, 8, generator=torch.Generator().manual_seed(0), dtype=torch.float64) + 0.2):
+        with pytest.raises(ValueError, match="all points with non-zero weight of an image coincide at batch index 0"):
+            fundamental_8point(p1, same, torch.cat([w.double(), torch.zeros(1, 12, dtype=torch.float64)], 1))
     weights[0, 7] = 1  # eight non-zero weights suffice
     torch.testing.assert_close(fundamental_8point(p1, p2, weights)[0], s.F, atol=1e-9, rtol=0)
     with pytest.raises(TypeError, match="'weights' must be a tensor of dtype torch.float64, got list"):

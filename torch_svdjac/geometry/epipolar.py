@@ -62,9 +62,12 @@ def _check_points(points1, points2, weights, op: str) -> None:
     # general position (not fewer distinct ones, not all on a line or in too few with weight)
     p1, p2, w = values_of(points1, points2, weights)  # aligned under vmap: they broadcast
     with torch.no_grad():
-        # the Hartley normalisation divides by this spread (of the points with non-zero weight)
-        spread = _hartley_statistics(p1, w)[1].minimum(_hartley_statistics(p2, w)[1])
-        flat = ~(spread > 0)
+        # the Hartley normalisation divides by this spread (of the points with non-zero weight),
+        # which for coinciding points is rounding of the weighted centroid
+        eps = torch.finfo(p1.dtype).eps
+        flat = torch.zeros(p1.shape[:-2], dtype=torch.bool, device=p1.device)
+        for p in (p1, p2):
+            flat = flat | ~(_hartley_statistics(p, w)[1] > 16 * eps * p.abs().amax((-2, -1)))
         if bool(flat.any()):
             which = "all points" if w is None else "all points with non-zero weight"
             raise ValueError(f"{op}(): {which} of an image coincide at batch index {first_bad(flat)}")

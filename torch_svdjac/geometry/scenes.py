@@ -242,7 +242,8 @@ def add_noise(points: Tensor, sigma: float, *, n_samples: Optional[int] = None,
               generator: Optional[torch.Generator] = None) -> Tensor:
     """``points`` plus isotropic Gaussian pixel noise of std ``sigma``; with ``n_samples``, a
     leading dim of that many independent draws. The result is on the points' device; the
-    noise is drawn on the generator's (the same draws for points on any device).
+    noise is drawn on the generator's device (so a CPU generator gives the same draws for
+    points on any device), or on the points' device from its default generator.
 
     Example:
         >>> add_noise(torch.zeros(5, 2, dtype=torch.float64), 1.0, n_samples=3).shape
@@ -265,8 +266,7 @@ def add_noise(points: Tensor, sigma: float, *, n_samples: Optional[int] = None,
     if generator is not None and not isinstance(generator, torch.Generator):
         raise TypeError(f"{op}(): argument 'generator' must be a torch.Generator or None, got {type(generator).__name__}")
     shape = points.shape if n_samples is None else (int(n_samples), *points.shape)
-    # drawn where the generator lives (a CPU generator gives the same draws for points on any
-    # device), then moved to the points
+    # drawn where the generator lives, then moved to the points
     where = generator.device if generator is not None else points.device
     noise = torch.randn(shape, generator=generator, dtype=points.dtype, device=where)
     return points + sigma * noise.to(points.device)
