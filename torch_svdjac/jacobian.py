@@ -58,7 +58,7 @@ def svd_jacobian(
     The O(N⁴) factorisation of DESIGN.md D7 — the size of the answer — instead of the O(N⁵) of
     solving the paper's 2×2 systems for every entry or of ``torch.func.jacfwd``. At repeated
     or zero singular values it is the minimum-norm Jacobian (DESIGN.md D2): finite, and exact
-    when contracted with gauge-invariant functions (see :func:`torch_svdjac.svd`).
+    when contracted with the gauge-invariant functions that :func:`torch_svdjac.svd` lists.
 
     Args:
         A: ``(*, M, N)`` float32/float64 tensor.

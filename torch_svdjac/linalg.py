@@ -107,8 +107,10 @@ def svd(A: Tensor, full_matrices: bool = False, *, degenerate_tol: Optional[floa
     * exact whenever the singular values are distinct, and non-zero for a non-square ``A``
       (to first and second order);
     * at repeated singular values, exact for every loss invariant to rotations inside each
-      repeated cluster — functions of ``S``, subspace projectors such as ``U[:, :2] @ U[:, :2].T``,
-      null vectors up to sign, and ``R = U W Vh`` from an essential matrix; and at zero
+      repeated cluster that does not change as the cluster splits — symmetric functions of
+      ``S``, subspace projectors such as ``U[:, :2] @ U[:, :2].T``, null vectors up to sign,
+      and ``R = U W Vh`` from an essential matrix; not for ``U f(S) Vh`` with ``f' != 0`` there,
+      the reconstruction included, which misses the cluster's splitting direction; and at zero
       singular values of a square matrix, likewise for losses invariant to the sign split
       between ``u_k`` and ``v_k`` (of a non-square one, a loss that sees ``s_k`` only through
       ``u_k s_k``, such as the reconstruction, loses the part of ``dA`` outside ``A``'s column
