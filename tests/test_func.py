@@ -3,7 +3,7 @@ import pytest
 import torch
 
 import torch_svdjac
-from helpers import torch_svd
+from helpers import torch_svd, with_spectrum
 
 
 def ours(A):
@@ -109,6 +109,44 @@ def test_compile_fullgraph(A, backend):
     train_loss(y).backward()
     torch.testing.assert_close(loss, train_loss(A))
     torch.testing.assert_close(x.grad, y.grad)
+
+
+@pytest.mark.parametrize("requires_grad", [False, True])
+def test_compile_with_a_tolerance_that_varies(gen, requires_grad):
+    """A Python float tolerance that changes between calls becomes a SymFloat under
+    torch.compile's automatic dynamic shapes; the argument check used math.isfinite on it and
+    fullgraph refused the second call. The tolerance must still take effect: it decides here
+    whether the close pair (gap 1e-3) counts as repeated."""
+    torch._dynamo.reset()
+    A = with_spectrum(gen, [1.0, 1.0 - 1e-3, 0.5], 3, 3)
+
+    def f(A, tol):
+        U, S, Vh = torch_svdjac.svd(A, degenerate_tol=tol)
+        return (U[:, 0] * torch.arange(1.0, 4.0, dtype=A.dtype)).sum(), S
+
+    compiled = torch.compile(f, backend="aot_eager", fullgraph=True)
+    for tol in (1e-6, 1e-2, 1e-5, 0.5):
+        x, y = A.clone().requires_grad_(requires_grad), A.clone().requires_grad_(requires_grad)
+        got, want = compiled(x, tol), f(y, tol)
+        torch.testing.assert_close(got, want)
+        if requires_grad:
+            gx, gy = torch.autograd.grad(got[0], x), torch.autograd.grad(want[0], y)
+            torch.testing.assert_close(gx, gy)
+    if requires_grad:  # the tolerance matters for the gradient: 1e-6 and 1e-2 differ
+        g = [torch.func.grad(lambda X: f(X, t)[0])(A) for t in (1e-6, 1e-2)]
+        assert float((g[0] - g[1]).abs().max()) > 1.0
+
+
+def test_grad_of_vmap_inside_compile(gen):
+    """As the README says: grad of a vmap inside a compiled function is refused under
+    fullgraph=True (Dynamo: Unsupported) and right without it (that part runs eagerly)."""
+    X = torch.randn(5, 4, 3, generator=gen, dtype=torch.float64)
+    f = torch.func.grad(lambda X: torch.func.vmap(lambda A: torch_svdjac.svd(A).S.pow(2).sum())(X).sum())
+    torch._dynamo.reset()
+    with pytest.raises(torch._dynamo.exc.Unsupported):
+        torch.compile(f, backend="aot_eager", fullgraph=True)(X)
+    torch._dynamo.reset()
+    torch.testing.assert_close(torch.compile(f, backend="aot_eager")(X), 2 * X)  # d‖A‖²/dA = 2A
 
 
 @pytest.mark.parametrize("transform", ["grad", "jacrev"])

@@ -397,3 +397,26 @@ def test_messages_name_the_called_op(case):
 def test_non_numeric_arguments_are_named(call, argument):
     with pytest.raises((TypeError, ValueError), match=f"argument '{argument}'"):
         call()
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_half_precision_under_autocast_runs_in_float32(dtype):
+    """Under CPU autocast a layer's half-precision output reaches the SVD: torch.linalg.svd runs
+    it in float32, and so do these (they raised TypeError); outside autocast half precision is
+    still refused."""
+    gen = torch.Generator().manual_seed(7)
+    A = torch.randn(4, 3, 3, generator=gen).to(dtype).requires_grad_()
+    with torch.autocast("cpu", dtype=dtype):
+        U, S, Vh = torch_svdjac.svd(A)
+        vals = torch_svdjac.svdvals(A)
+        J = torch_svdjac.svd_jacobian(A.detach())
+        want = torch.linalg.svd(A.detach())
+    assert S.dtype == vals.dtype == J.S.dtype == want.S.dtype == torch.float32
+    torch.testing.assert_close(S, torch_svdjac.svd(A.detach().float()).S)
+    torch.testing.assert_close(vals, want.S)
+    torch.testing.assert_close(J.dS, torch_svdjac.svd_jacobian(A.detach().float()).dS)
+    (g,) = torch.autograd.grad(S.sum(), A)
+    assert g.dtype == dtype
+    torch.testing.assert_close(g.float(), (U @ Vh).detach(), atol=1e-2, rtol=0)  # dΣs/dA = U Vᵀ
+    with pytest.raises(TypeError, match=f"must be float32 or float64, got {dtype}"):
+        torch_svdjac.svd(A)

@@ -572,3 +572,19 @@ def test_compiles_fullgraph(backend, monkeypatch):
     gx, = torch.autograd.grad(compiled(x), x)
     gy, = torch.autograd.grad(f(y), y)
     torch.testing.assert_close(gx, gy, atol=1e-10, rtol=0)
+
+
+def test_differentiable_svd_jacobian_under_inductor():
+    """A batch of float64 matrices that requires grad runs the reference formulas compiled by
+    inductor: a first version of their scaling used torch.frexp, whose vectorised float64 C++
+    inductor fails to compile (CppCompileError)."""
+    torch._dynamo.reset()
+    gen = torch.Generator().manual_seed(4)
+    A = torch.randn(16, 3, 3, dtype=torch.float64, generator=gen)
+    W = torch.randn(16, 3, 3, 3, 3, dtype=torch.float64, generator=gen)
+    f = lambda A: (torch_svdjac.svd_jacobian(A).dU * W).sum()
+    x, y = A.clone().requires_grad_(), A.clone().requires_grad_()
+    got = torch.compile(f, backend="inductor", fullgraph=True)(x)
+    want = f(y)
+    torch.testing.assert_close(got, want, atol=1e-10, rtol=0)
+    torch.testing.assert_close(torch.autograd.grad(got, x)[0], torch.autograd.grad(want, y)[0], atol=1e-8, rtol=0)

@@ -233,6 +233,11 @@ class TestOperatorChecks:
             (ops.svd_jacobian, (U.to(torch.complex128), S, Vh, None)),
             (ops.svd_with_jacobian, (torch.ones(3, dtype=f64), None)),
             (ops.svd, (torch.ones(3, 3, dtype=torch.int32), False)),
+            (ops.svd_backward, (None, S, None, U, S, Vh, False, -1.0)),
+            (ops.svd_jvp, (torch.zeros(2, 4, 3, dtype=f64), U, S, Vh, False, float("nan"))),
+            (ops.svd_jacobian, (U, S, Vh, float("inf"))),
+            (ops.svd_with_jacobian, (torch.ones(3, 3, dtype=f64), -1e-5)),
+            (ops.svd_differentiable, (torch.ones(3, 3, dtype=f64), False, -2.5)),
         ]
 
         def outcome(op, args, mode=None):

@@ -6,6 +6,7 @@ let ``torch.func`` transforms call them on batched tensors.
 """
 from __future__ import annotations
 
+import math
 import os
 from typing import Optional, Tuple
 
@@ -115,6 +116,15 @@ def _check_like_fake(t: Tensor, ref: Tensor, op: str, name: str, shape) -> None:
     )
 
 
+def _check_tol_fake(tol, op: str) -> None:
+    """The C++ check_tol() of csrc/common.cpp, for traced calls (same message: C++ prints the
+    double as %g does)."""
+    torch._check_value(
+        tol is None or 0.0 <= tol < math.inf,
+        lambda: f"{op}(): argument 'tol' must be None or a finite number >= 0, got {tol:g}",
+    )
+
+
 def _check_factors_fake(U: Tensor, S: Tensor, Vh: Tensor, full_matrices: bool, op: str):
     """The C++ check_factors() of csrc/svd.cpp for fake tensors: the (M, N, K) of the factors
     of one (..., M, N) input, so that a traced call fails where the kernel would."""
@@ -138,12 +148,15 @@ def _svd_fake(A, full_matrices):
 
 @torch.library.register_fake("svdjac::svd_differentiable")
 def _svd_differentiable_fake(A, full_matrices, tol):
-    return _svd_fake(A, full_matrices)
+    out = _svd_fake(A, full_matrices)
+    _check_tol_fake(tol, "svd_differentiable")
+    return out
 
 
 @torch.library.register_fake("svdjac::svd_backward")
 def _svd_backward_fake(gU, gS, gVh, U, S, Vh, full_matrices, tol):
     _check_factors_fake(U, S, Vh, full_matrices, "svd_backward")
+    _check_tol_fake(tol, "svd_backward")
     for name, g, like in (("gU", gU, U), ("gS", gS, S), ("gVh", gVh, Vh)):
         if g is not None:
             _check_like_fake(g, U, "svd_backward", name, like.shape)
@@ -153,6 +166,7 @@ def _svd_backward_fake(gU, gS, gVh, U, S, Vh, full_matrices, tol):
 @torch.library.register_fake("svdjac::svd_jvp")
 def _svd_jvp_fake(dA, U, S, Vh, full_matrices, tol):
     M, N, _ = _check_factors_fake(U, S, Vh, full_matrices, "svd_jvp")
+    _check_tol_fake(tol, "svd_jvp")
     _check_like_fake(dA, U, "svd_jvp", "dA", (*U.shape[:-2], M, N))
     return U.new_empty(U.shape), S.new_empty(S.shape), Vh.new_empty(Vh.shape)
 
@@ -160,6 +174,7 @@ def _svd_jvp_fake(dA, U, S, Vh, full_matrices, tol):
 @torch.library.register_fake("svdjac::svd_jacobian")
 def _svd_jacobian_fake(U, S, Vh, tol):
     M, N, K = _check_factors_fake(U, S, Vh, False, "svd_jacobian")
+    _check_tol_fake(tol, "svd_jacobian")
     batch = U.shape[:-2]
     return U.new_empty((*batch, M, K, M, N)), U.new_empty((*batch, K, M, N)), U.new_empty((*batch, K, N, M, N))
 
@@ -167,6 +182,7 @@ def _svd_jacobian_fake(U, S, Vh, tol):
 @torch.library.register_fake("svdjac::svd_with_jacobian")
 def _svd_with_jacobian_fake(A, tol):
     _check_matrix_fake(A, "svd_jacobian", "A")  # the C++ operator names the public function
+    _check_tol_fake(tol, "svd_jacobian")
     U, S, Vh = _svd_fake(A, False)
     return (U, S, Vh, *_svd_jacobian_fake(U, S, Vh, tol))
 

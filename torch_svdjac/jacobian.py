@@ -115,7 +115,7 @@ def svd_jacobian(
         M, N = A.shape[-2:]
         if A.numel() * min(M, N) * (M + 1 + N) * A.element_size() <= max_bytes:  # jacobian_nbytes
             return SVDJacobian._make(_ops.svd_with_jacobian(A, None))  # (its errors name svd_jacobian)
-    _check_matrix(A, "A", "svd_jacobian")
+    A = _check_matrix(A, "A", "svd_jacobian")
     tol = _check_tol(degenerate_tol, "svd_jacobian")
     if isinstance(max_bytes, bool) or not isinstance(max_bytes, numbers.Real):
         raise TypeError(f"svd_jacobian(): argument 'max_bytes' must be a non-negative number, got {max_bytes!r}")
@@ -170,7 +170,7 @@ def finite_difference_jacobian(A: Tensor, *, step: Optional[float] = None) -> SV
     Returns:
         :class:`SVDJacobian` in the layout of :func:`svd_jacobian` (not differentiable).
     """
-    _check_matrix(A, "A", "finite_difference_jacobian")
+    A = _check_matrix(A, "A", "finite_difference_jacobian")
     if A.device.type == "meta":
         raise ValueError("finite_difference_jacobian(): argument 'A' is a meta tensor; differences need its values")
     if step is not None:

@@ -31,7 +31,8 @@ class SVDResult(NamedTuple):
 _REAL_DTYPES = (torch.float32, torch.float64)
 
 
-def _check_matrix(A, name: str, op: str) -> None:
+def _check_matrix(A, name: str, op: str) -> Tensor:
+    """A checked; returned as float32 where autocast is on for a float16/bfloat16 A."""
     if not isinstance(A, Tensor):
         raise TypeError(f"{op}(): argument '{name}' must be a torch.Tensor, got {type(A).__name__}")
     if A.is_complex():
@@ -39,7 +40,10 @@ def _check_matrix(A, name: str, op: str) -> None:
             f"{op}(): argument '{name}' has complex dtype {A.dtype}; complex inputs are not supported yet"
         )
     if A.dtype not in _REAL_DTYPES:
-        raise TypeError(f"{op}(): argument '{name}' must be float32 or float64, got {A.dtype}")
+        if A.dtype in (torch.float16, torch.bfloat16) and torch.is_autocast_enabled(A.device.type):
+            A = A.float()  # autocast's policy for linear algebra, as torch.linalg.svd: float32
+        else:
+            raise TypeError(f"{op}(): argument '{name}' must be float32 or float64, got {A.dtype}")
     if A.layout is not torch.strided or A.is_nested:
         got = "a nested tensor" if A.is_nested else f"layout {A.layout}"
         raise TypeError(f"{op}(): argument '{name}' must be a dense (strided) tensor, got {got}")
@@ -47,6 +51,7 @@ def _check_matrix(A, name: str, op: str) -> None:
         raise ValueError(
             f"{op}(): argument '{name}' must have at least 2 dimensions (..., M, N), got shape {tuple(A.shape)}"
         )
+    return A
 
 
 def _as_float(x: numbers.Real) -> float:
@@ -65,7 +70,9 @@ def _check_tol(degenerate_tol, op: str) -> Optional[float]:
     if isinstance(degenerate_tol, bool) or not isinstance(degenerate_tol, numbers.Real):
         raise TypeError(f"{op}(): argument 'degenerate_tol' must be a Python float or None, got {type(degenerate_tol).__name__}")
     tol = _as_float(degenerate_tol)
-    if not (math.isfinite(tol) and tol >= 0.0):
+    # comparisons rather than math.isfinite: under torch.compile a tolerance that varies between
+    # calls is a SymFloat, which comparisons (guards) handle and math.isfinite does not
+    if not (0.0 <= tol < math.inf):
         got = repr(degenerate_tol)
         if isinstance(degenerate_tol, numbers.Integral) and math.isinf(tol):
             sign = "a negative" if tol < 0 else "an"
@@ -146,7 +153,7 @@ def svd(A: Tensor, full_matrices: bool = False, *, degenerate_tol: Optional[floa
         >>> bool(torch.isfinite(A.grad).all())
         True
     """
-    _check_matrix(A, "A", "svd")
+    A = _check_matrix(A, "A", "svd")
     if not isinstance(full_matrices, bool):
         kind = type(full_matrices)
         name = kind.__qualname__ if kind.__module__ == "builtins" else f"{kind.__module__}.{kind.__qualname__}"
@@ -176,7 +183,7 @@ def svdvals(A: Tensor, *, degenerate_tol: Optional[float] = None) -> Tensor:
         >>> torch_svdjac.svdvals(torch.eye(2, dtype=torch.float64))
         tensor([1., 1.], dtype=torch.float64)
     """
-    _check_matrix(A, "A", "svdvals")
+    A = _check_matrix(A, "A", "svdvals")
     _check_tol(degenerate_tol, "svdvals")
     with _as_op("svdvals"):
         return svd(A, degenerate_tol=degenerate_tol).S

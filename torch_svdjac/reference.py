@@ -54,9 +54,13 @@ def coupling(S: Tensor, tol: Optional[float] = None) -> Coupling:
     finfo = torch.finfo(S.dtype)
     limit = math.frexp(finfo.max)[1] - 2  # C++'s max_exponent - 2: 1022 for float64, 126 for float32
     window = 2.0 ** (500 if S.dtype == torch.float64 else 60)
-    exponent = (torch.frexp(smax).exponent - 1).clamp(-limit, limit)
-    inv = torch.ldexp(torch.ones_like(smax), -exponent)
-    keep = (smax > 0) & smax.isfinite() & ((smax < 1 / window) | (smax > window)) & ((inv >= 1) | (tau * inv >= finfo.tiny))
+    ordinary = (smax > 0) & smax.isfinite()
+    # floor(log2) rather than torch.frexp, which inductor's vectorised float64 C++ does not
+    # compile (torch 2.15); it may be one above frexp's exponent - 1 next to a power of two,
+    # which leaves the scaled s_k below 2 all the same; exp2 of an integer is exact
+    exponent = torch.floor(torch.log2(torch.where(ordinary, smax, torch.ones_like(smax)))).clamp(-limit, limit)
+    inv = torch.exp2(-exponent)
+    keep = ordinary & ((smax < 1 / window) | (smax > window)) & ((inv >= 1) | (tau * inv >= finfo.tiny))
     inv = torch.where(keep, inv, torch.ones_like(smax))
     sk, sl = S.unsqueeze(-1), S.unsqueeze(-2)
     offdiag = ~torch.eye(K, dtype=torch.bool, device=S.device)
