@@ -179,7 +179,7 @@ void dense_backward(const T* gU, const T* gS, const T* gVh, const T* U, const T*
   if (has_right) gemm<T>(false, false, M, N, K, T(1), U, ku, rightT, N, T(1), gA, N);
 }
 
-// P = U^T dA V, dS = diag P, sym = (P + P^T) o E, skew = (P - P^T) o F (computed scaled, as small_jvp);
+// P = U^T dA V, dS = diag P, sym = (P + P^T) o E, skew = (P - P^T) o F (tangent_omegas);
 //   dU = U (sym + skew) / 2 + (dA V - U P) S+            (the second term when M > K),
 //   dV = V (sym - skew) / 2 + (dA^T U - V P^T) S+        (N > K),
 //   full_matrices: dU_perp = -U (S+ o (U_perp^T dA V)^T), dV_perp = -V (S+ o (V_perp^T dA^T U)^T).
@@ -195,12 +195,8 @@ void dense_jvp(const T* dA, const T* U, const T* S, const T* Vh, int64_t M, int6
   gemm<T>(true, false, K, K, M, T(1), U, ku, dAV, K, T(0), P, K);
   for (int64_t k = 0; k < K; ++k) {
     dS[k] = P[k * K + k];
-    for (int64_t l = 0; l < K; ++l) {  // as small_jvp: halves of P in units of the scale, 0 at k = l
-      const T a = T(0.5) * P[k * K + l] * inv, b = T(0.5) * P[l * K + k] * inv;
-      const T sym = k == l ? T(0) : (a + b) * E[k * K + l], skw = k == l ? T(0) : (a - b) * F[k * K + l];
-      Cu[k * K + l] = sym + skw;
-      Cv[k * K + l] = sym - skw;
-    }
+    for (int64_t l = 0; l < K; ++l)
+      tangent_omegas(P[k * K + l], P[l * K + k], E[k * K + l], F[k * K + l], inv, Cu[k * K + l], Cv[k * K + l]);
   }
   gemm<T>(false, false, M, K, K, T(1), U, ku, Cu, K, T(0), dU, ku);
   gemm<T>(true, false, K, N, K, T(1), Cv, K, Vh, N, T(0), dVh, N);

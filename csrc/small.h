@@ -62,6 +62,17 @@ void normalize_signs(T* U, T* Vh, int64_t M, int64_t N, int64_t ku, int64_t kv);
 template <typename T>
 T scalar_coupling(const T* S, int K, const double* tol, T* E, T* F, T* Sinv);
 
+// D2 for a tangent: the (k, l) entries of Omega_U and Omega_V from P_kl, P_lk and E_kl, F_kl in
+// scalar_coupling's units (inv = its return value). The halves of P are scaled first, so that
+// P_kl + P_lk cannot overflow (at k = l, E = F = 0 then give 0, not inf * 0).
+template <typename T>
+inline void tangent_omegas(T pkl, T plk, T e, T f, T inv, T& om_u, T& om_v) {
+  const T a = T(0.5) * pkl * inv, b = T(0.5) * plk * inv;
+  const T sym = (a + b) * e, skew = (a - b) * f;
+  om_u = sym + skew;
+  om_v = sym - skew;
+}
+
 // gA (M x N) = VJP of DESIGN.md D5/D6; gU, gS, gVh may be null (zero). Shapes as small_svd.
 template <typename T>
 void small_backward(const T* gU, const T* gS, const T* gVh, const T* U, const T* S, const T* Vh,

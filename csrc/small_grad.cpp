@@ -163,15 +163,7 @@ void small_jvp(const T* dA, const T* U, const T* S, const T* Vh, int M, int N, i
   T omU[L][L], omV[L][L];
   for (int k = 0; k < K; ++k) {
     dS[k] = P[k][k];  // D1
-    for (int l = 0; l < K; ++l) {
-      // D2, with the halves of P in units of the scale first: neither P_kl + P_lk nor a
-      // product with a coupling overflows unless the answer does (and E, F are 0 at k = l,
-      // where inf * 0 would be NaN).
-      const T a = T(0.5) * P[k][l] * inv, b = T(0.5) * P[l][k] * inv;
-      const T sym = k == l ? T(0) : (a + b) * E[k * K + l], skew = k == l ? T(0) : (a - b) * F[k * K + l];
-      omU[k][l] = sym + skew;
-      omV[k][l] = sym - skew;
-    }
+    for (int l = 0; l < K; ++l) tangent_omegas(P[k][l], P[l][k], E[k * K + l], F[k * K + l], inv, omU[k][l], omV[k][l]);
   }
   for (int i = 0; i < M; ++i)
     for (int k = 0; k < K; ++k) {

@@ -166,14 +166,10 @@ def svd_jvp(
     dAtU = dA.mT @ Uk
     P = Uk.mT @ dAV  # P = U^T dA V
     dS = P.diagonal(dim1=-2, dim2=-1)  # D1
-    # D2: halves of x + y and x - y, with P in units of the scale first: neither P + P^T nor a
-    # product with a coupling overflows unless the answer does (E, F are 0 on the diagonal,
-    # which the mask keeps out of an inf * 0).
+    # D2: halves of x + y and x - y, with P in units of the scale first, so that P + P^T cannot
+    # overflow (on the diagonal, E = F = 0 then give 0, not inf * 0); as tangent_omegas in C++
     half = 0.5 * P * inv2
-    off = ~torch.eye(K, dtype=torch.bool, device=P.device)
-    zero = torch.zeros_like(half)
-    sym = torch.where(off, (half + half.mT) * c.E, zero)
-    skew = torch.where(off, (half - half.mT) * c.F, zero)
+    sym, skew = (half + half.mT) * c.E, (half - half.mT) * c.F
     dU = Uk @ (sym + skew)
     dV = Vk @ (sym - skew)
     if M > K:  # D3
