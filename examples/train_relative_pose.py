@@ -368,10 +368,19 @@ def main(argv=None):
     parser.add_argument("--threads", type=int, default=1,
                         help="torch CPU threads (default 1: the tensors are small, extra threads mostly add overhead)")
     args = parser.parse_args(argv)
+    # an explicit 0 is an error, not "the default" (``args.epochs or 20`` had run 20 epochs)
+    epochs = args.epochs if args.epochs is not None else (8 if args.quick else 20)
+    n_train = args.train_scenes if args.train_scenes is not None else (384 if args.quick else 1024)
+    n_test = args.test_scenes if args.test_scenes is not None else (256 if args.quick else 512)
+    for flag, value, low in (("--epochs", epochs, 1), ("--train-scenes", n_train, 1), ("--test-scenes", n_test, 1),
+                             ("--points", args.points, K_NEIGHBOURS + 1), ("--batch-size", args.batch_size, 1),
+                             ("--threads", args.threads, 1)):
+        if value < low:
+            why = f" (each point's features look at its {K_NEIGHBOURS} nearest neighbours)" if flag == "--points" else ""
+            parser.error(f"{flag} must be at least {low}{why}, got {value}")
+    if not (math.isfinite(args.lr) and args.lr > 0):
+        parser.error(f"--lr must be a positive finite number, got {args.lr}")
     torch.set_num_threads(args.threads)
-    epochs = args.epochs or (8 if args.quick else 20)
-    n_train = args.train_scenes or (384 if args.quick else 1024)
-    n_test = args.test_scenes or (256 if args.quick else 512)
     outliers, sigma = (0.3, 0.4), (0.5, 1.0)
     start = time.perf_counter()
     log = lambda s: print(s, flush=True)  # noqa: E731

@@ -40,3 +40,22 @@ def test_train_relative_pose_quick(capsys):
     assert results["trained"]["rot_median"] < 2.0
     assert results["trained"]["t_median"] < 5.0
     assert "median held-out rotation error with torch_svdjac" in log
+
+
+def test_train_relative_pose_refuses_bad_arguments(capsys):
+    """An explicit 0 ran the default (``args.epochs or 20``); a batch size, thread count or
+    point count too small died with tracebacks from range(), torch or topk."""
+    import pytest
+
+    main = _load_example().main
+    for argv, message in ((["--epochs", "0"], "--epochs must be at least 1, got 0"),
+                          (["--train-scenes", "0"], "--train-scenes must be at least 1, got 0"),
+                          (["--test-scenes", "0"], "--test-scenes must be at least 1, got 0"),
+                          (["--points", "5"], "--points must be at least 9 (each point's features look at its 8 nearest"),
+                          (["--batch-size", "0"], "--batch-size must be at least 1, got 0"),
+                          (["--threads", "0"], "--threads must be at least 1, got 0"),
+                          (["--lr", "nan"], "--lr must be a positive finite number, got nan")):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["--quick", *argv])
+        assert exit_info.value.code == 2
+        assert message in capsys.readouterr().err, argv

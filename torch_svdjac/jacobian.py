@@ -188,6 +188,16 @@ def finite_difference_jacobian(A: Tensor, *, step: Optional[float] = None) -> SV
                 f"finite_difference_jacobian(): argument 'step' must be a positive finite number, got {_describe_number(step)}"
             )
         step = float(step)
+        if A.numel():  # all matrices checked before any work
+            amax = A.detach().abs().amax((-2, -1))  # (*batch)
+            lost = ~(step > 4 * torch.finfo(A.dtype).eps * amax)
+            if bool(lost.any()):
+                first = tuple(int(i) for i in lost.nonzero()[0])
+                where = f" at batch index ({', '.join(map(str, first))})" if first else ""
+                raise ValueError(
+                    f"finite_difference_jacobian(): argument 'step' ({step!r}) is too small for A (max |A| = "
+                    f"{float(amax[first])!r}{where}): steps up to 4 eps max |A| are lost to rounding in A ± step"
+                )
     *batch, M, N = A.shape
     K = min(M, N)
     with torch.no_grad(), _as_op("finite_difference_jacobian"):
@@ -198,12 +208,6 @@ def finite_difference_jacobian(A: Tensor, *, step: Optional[float] = None) -> SV
         for a, u, s, vh in zip(*flat):
             smax = float(s[0]) if K else 0.0
             h = step if step is not None else torch.finfo(A.dtype).eps ** (1 / 3) * (smax if smax > 0 else 1.0)
-            if step is not None and a.numel() and not h > 4 * torch.finfo(A.dtype).eps * float(a.abs().max()):
-                where = f" at batch index {len(out['dS'])}" if batch else ""
-                raise ValueError(
-                    f"finite_difference_jacobian(): argument 'step' ({step!r}) is too small for A (max |A| = "
-                    f"{float(a.abs().max())!r}{where}): steps up to 4 eps max |A| are lost to rounding in A ± step"
-                )
             perturbed = torch.cat([a + h * eye, a - h * eye])  # (2 M N, M, N)
             Up, Sp, Vhp = align_svd(*svd(perturbed), u, s, vh, tol=h)
             diff = [(x[: M * N] - x[M * N :]) / (2 * h) for x in (Up, Sp, Vhp)]  # leading (i, j)

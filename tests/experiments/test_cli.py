@@ -166,3 +166,42 @@ def test_motion_too_noisy_for_a_covariance(capsys, tmp_path):
         main(["motion", "--sigmas", "100", "--trials", "10", "--out", str(tmp_path), "--no-progress"])
     assert exit_info.value.code == 2
     assert "trials picked the right pose candidate, fewer than the 4 a covariance needs" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, hidden, message", [
+    (["realpair"], ("cv2",), "realpair needs the package opencv-python-headless, not installed: pip install -e '.[experiments]'"),
+    (["all"], ("cv2", "skimage"), "all needs the packages opencv-python-headless, scikit-image, not installed"),
+    (["epipoles"], ("matplotlib",), "epipoles needs the package matplotlib, not installed"),
+    (["epipoles", "--progress"], ("tqdm",), "epipoles needs the package tqdm"),
+])
+def test_missing_optional_packages_are_named_up_front(no_runs, capsys, tmp_path, monkeypatch, argv, hidden, message):
+    """Without the "experiments" extra the earlier experiments ran (minutes, in full mode) and the
+    run then died with a ModuleNotFoundError traceback and no report."""
+    real = cli.importlib.util.find_spec
+    monkeypatch.setattr(cli.importlib.util, "find_spec", lambda name, *a: None if name in hidden else real(name, *a))
+    progress = "--progress" in argv
+    argv = [a for a in argv if a != "--progress"] + ([] if progress else ["--no-progress"])
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv + ["--out", str(tmp_path)])
+    assert exit_info.value.code == 2 and no_runs == []
+    assert message in capsys.readouterr().err
+    # realpair's packages are not asked of the synthetic experiments
+    if "matplotlib" not in hidden and "tqdm" not in hidden:
+        assert main(["selfcalib", "--no-progress", "--out", str(tmp_path)]) == 0
+
+
+def test_report_names_a_command_that_can_be_pasted(no_runs, tmp_path, monkeypatch):
+    """The command in the report is shell-quoted (a folder with a space, --sigmas with one), and a
+    failed run leaves no earlier run's report beside its new files."""
+    out = tmp_path / "with space"
+    assert main(["selfcalib", "--sigmas", "0.5, 1", "--out", str(out), "--no-progress"]) == 0
+    line = (out / "report.md").read_text().splitlines()[2]
+    assert f"--sigmas '0.5, 1' --out '{out}' --no-progress`" in line, line
+
+    def fail(*args):
+        raise cli.SettingsError("too noisy")
+
+    monkeypatch.setattr(cli.motion, "run", fail)
+    with pytest.raises(SystemExit):
+        main(["motion", "--out", str(out), "--no-progress"])
+    assert not (out / "report.md").exists()

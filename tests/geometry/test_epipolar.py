@@ -10,6 +10,7 @@ from torch_svdjac.geometry import (
     fundamental_8point,
     fundamental_with_covariance,
     make_scene,
+    normalize_fundamental,
 )
 from torch_svdjac.geometry.epipolar import _null_vectors
 from torch_svdjac.geometry.scenes import intrinsics
@@ -420,3 +421,50 @@ def test_fundamental_covariance_is_exactly_sigma2_j_jt(weighted):
         J[:, i] = (Fs[0] - Fs[1]).flatten() / (2 * h)
     torch.testing.assert_close(F[0], fundamental_8point(p1[None], p2[None], w)[0], rtol=0, atol=1e-14)
     torch.testing.assert_close(cov_F[0], 0.7**2 * J @ J.T, rtol=1e-6, atol=1e-7 * float(cov_F[0].abs().max()))
+
+
+def test_covariances_that_are_not_covariances_are_refused():
+    """A negated or asymmetric Λ_F gave negative or asymmetric epipole and pose covariances,
+    silently; rounding-level asymmetry and negative eigenvalues (J Λ Jᵀ) stay accepted."""
+    from torch_svdjac.geometry import essential_from_fundamental_with_covariance, motion_with_covariance
+
+    s = scene(20)
+    F, C = fundamental_with_covariance(s.points1[None], s.points2[None], sigma=0.5)
+    E, _ = essential_from_fundamental_with_covariance(F, C, s.K1, s.K2)
+    evals = torch.linalg.eigvalsh(C[0])
+    assert abs(float(evals[0])) < 1e-12 * float(evals[-1])  # rank 7: two eigenvalues at rounding level
+    calls = {
+        "epipoles_with_covariance": lambda c: epipoles_with_covariance(F, c),
+        "epipoles_on_sphere_with_covariance": lambda c: epipoles_on_sphere_with_covariance(F, c),
+        "essential_from_fundamental_with_covariance": lambda c: essential_from_fundamental_with_covariance(F, c, s.K1, s.K2),
+        # (any (1, 9, 9) covariance will do as cov_E)
+        "motion_with_covariance": lambda c: motion_with_covariance(E, c, s.points1[None], s.points2[None], s.K1, s.K2),
+    }
+    for op, call in calls.items():
+        call(C)  # accepted as computed (in float32 too, where its rounding is larger)
+        name = "cov_E" if op == "motion_with_covariance" else "cov_F"
+        with pytest.raises(ValueError, match=rf"{op}\(\): argument '{name}' is not positive semi-definite at batch index 0"):
+            call(-C)
+        lopsided = C.clone()
+        lopsided[0, 0, 8] += 1e-2 * float(C.abs().max())
+        with pytest.raises(ValueError, match=rf"{op}\(\): argument '{name}' is not symmetric at batch index 0"):
+            call(lopsided)
+    Ff, Cf = fundamental_with_covariance(s.points1[None].float(), s.points2[None].float(), sigma=0.5)
+    epipoles_on_sphere_with_covariance(Ff, Cf)
+
+
+def test_normalize_fundamental_checks_and_scales():
+    """The public gauge: zero or non-finite F raised nothing and gave NaN; an F ~1e-200 gave NaN
+    (|F|² underflowed); an int F failed inside torch."""
+    F = scene(10).F
+    for c in (1e-200, 1e200, -3.0):
+        torch.testing.assert_close(normalize_fundamental(c * F), F, rtol=1e-15, atol=1e-16)
+    torch.testing.assert_close(normalize_fundamental(1e-30 * F.float()), F.float(), rtol=1e-6, atol=1e-7)
+    with pytest.raises(ValueError, match=r"normalize_fundamental\(\): argument 'F' is zero at batch index 1"):
+        normalize_fundamental(torch.stack([F, torch.zeros(3, 3, dtype=torch.float64)]))
+    with pytest.raises(ValueError, match="argument 'F' has non-finite values"):
+        normalize_fundamental(torch.full((3, 3), float("nan")))
+    with pytest.raises(TypeError, match="argument 'F' must be a float32 or float64 tensor, got torch.int64"):
+        normalize_fundamental(torch.ones(3, 3, dtype=torch.int64))
+    with pytest.raises(ValueError, match=r"argument 'F' must have shape \(..., 3, 3\)"):
+        normalize_fundamental(torch.ones(3))

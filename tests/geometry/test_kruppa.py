@@ -200,7 +200,16 @@ BAD_SELFCAL = {  # name -> (keyword arguments over Fs = three F's, cov_Fs = None
     "init NaN": (dict(init=NAN33), ValueError, "argument 'init' has non-finite values"),
     "init (4, 4)": (dict(init=torch.eye(4, dtype=torch.float64)), ValueError, r"argument 'init' must have shape \(3, 3\) or \(B, 3, 3\)"),
     "init wrong B": (dict(init=torch.eye(3, dtype=torch.float64).expand(2, 3, 3)), ValueError, r"argument 'init' must have shape"),
-    "init negative f": (dict(init=-K800), ValueError, "argument 'init' must have positive focal lengths"),
+    "init negative f": (dict(init=K800 * torch.tensor([-1.0, 1, 1], dtype=torch.float64)), ValueError,
+                        r"argument 'init' must have K\[..., 2, 2\] != 0 and focal lengths"),
+    # a list had given AttributeError ('requires_grad'), a K with K[2, 2] = 0 was read as it stood
+    "init list": (dict(init=K800.tolist()), TypeError, "argument 'init' must be a float32 or float64 tensor, got list"),
+    "init singular": (dict(init=K800 * torch.tensor([1.0, 1, 0], dtype=torch.float64)), ValueError, "argument 'init' is singular"),
+    # a negated covariance weighed its residuals by 1/√tiny; an asymmetric one was read as it stood
+    "cov_Fs not PSD": (dict(cov_Fs=-torch.eye(9, dtype=torch.float64).expand(1, 3, 9, 9)), ValueError,
+                       r"argument 'cov_Fs' is not positive semi-definite at batch index \(0, 0\)"),
+    "cov_Fs asymmetric": (dict(cov_Fs=torch.eye(9, dtype=torch.float64).expand(1, 3, 9, 9) + torch.eye(9, dtype=torch.float64).roll(1, 1)),
+                          ValueError, r"argument 'cov_Fs' is not symmetric at batch index \(0, 0\)"),
     "width zero": (dict(image_size=(0, 480)), ValueError, "argument 'image_size' must be two finite positive numbers"),
     "width negative": (dict(image_size=(-640, 480)), ValueError, "argument 'image_size' must be two finite positive numbers"),
     "height inf": (dict(image_size=(640, float("inf"))), ValueError, "argument 'image_size' must be two finite positive numbers"),
@@ -262,3 +271,42 @@ def test_self_calibrate_refuses_fs_that_do_not_determine_k():
         with pytest.raises(ValueError, match=rf"problem {i} do not determine the intrinsics"):
             self_calibrate(batch, image_size=(640, 480))
     self_calibrate(good[None, :2], image_size=(640, 480))  # two independent motions suffice
+
+
+def test_self_calibrate_is_invariant_to_the_scales_of_fs_and_covariances():
+    """K is defined by the Fs up to their scales, and Eq. 12's minimiser does not change when a
+    problem's covariances share a factor. Raw |F| had under/overflowed (ValueError, or the start
+    returned silently in float32), and an absolute damping floor had stopped the iteration at
+    its start for covariances ~1e50 (float32: 1e25)."""
+    gen = torch.Generator().manual_seed(7)
+    Fs, covs = [], []
+    for s in scenes(3, 3, n_points=60):
+        F, C = fundamental_with_covariance(add_noise(s.points1, 1.0, generator=gen)[None],
+                                           add_noise(s.points2, 1.0, generator=gen)[None], sigma=1.0)
+        Fs.append(F[0])
+        covs.append(C[0])
+    Fs, covs = torch.stack(Fs)[None], torch.stack(covs)[None]
+    # (f_scales: of the Fs alone; fc_scales: of the Fs and, by f², their covariances; c_scales: of these)
+    for dtype, rtol, f_scales, fc_scales, c_scales in (
+            (torch.float64, 1e-8, (1e-200, 1e160), (1e-100, 1e100), (1e-40, 1e50)),
+            (torch.float32, 2e-3, (1e-25, 1e30), (1e-8, 1e8), (1e-20, 1e25))):
+        F, C = Fs.to(dtype), covs.to(dtype)
+        ref_w = params(self_calibrate(F, C, image_size=(640, 480)))
+        ref_u = params(self_calibrate(F, image_size=(640, 480)))
+        start = torch.tensor([640.0, 640, 320, 240], dtype=dtype)
+        assert float((ref_w - start).abs().min()) > 1.0 and float((ref_u - start).abs().min()) > 1.0  # it moved
+        for f in f_scales:
+            torch.testing.assert_close(params(self_calibrate(F * f, image_size=(640, 480))), ref_u, rtol=rtol, atol=0)
+        for f in fc_scales:  # each F's covariance scales with f²
+            torch.testing.assert_close(params(self_calibrate(F * f, C * (f * f), image_size=(640, 480))), ref_w, rtol=rtol, atol=0)
+        for c in c_scales:
+            torch.testing.assert_close(params(self_calibrate(F, C * c, image_size=(640, 480))), ref_w, rtol=rtol, atol=0)
+
+
+def test_self_calibrate_reads_init_up_to_scale():
+    """ω = A Aᵀ enters the residuals as a ratio: 2K is the camera K, and is read as K."""
+    Fs = three_fs()[None]
+    K = K800 * torch.tensor([1.1, 0.9, 1.0], dtype=torch.float64)[:, None]
+    for c in (2.0, -3.0):
+        got = self_calibrate(Fs, image_size=(640, 480), init=c * K, iterations=0)
+        torch.testing.assert_close(got[0], K, rtol=1e-15, atol=0)

@@ -50,6 +50,11 @@ BAD = {  # make_scene keyword arguments -> (exception, message)
     "epipoles one": (dict(epipoles=((1.0, 2.0),)), TypeError, r"argument 'epipoles' must be a pair \(e1, e2\)"),
     "epipoles short": (dict(epipoles=((1.0, 2.0), (3.0,))), TypeError, r"argument 'epipoles' must be a pair \(x, y\) of numbers"),
     "epipoles string": (dict(epipoles="ab"), TypeError, r"argument 'epipoles' must be a pair \(e1, e2\)"),
+    # R and t were silently ignored
+    "epipoles and R": (dict(epipoles=((458.123, 384.11), (526, 402)), R=torch.eye(3, dtype=torch.float64)), ValueError,
+                       "argument 'epipoles' fixes the pose: pass either 'epipoles' or 'R' and 't', not both"),
+    "epipoles and t": (dict(epipoles=((458.123, 384.11), (526, 402)), t=torch.tensor([1.0, 0, 0], dtype=torch.float64)),
+                       ValueError, "argument 'epipoles' fixes the pose"),
     "dtype int": (dict(dtype=torch.int64), TypeError, "argument 'dtype' must be torch.float32 or torch.float64"),
     "dtype half": (dict(dtype=torch.float16), TypeError, "argument 'dtype' must be torch.float32 or torch.float64"),
     "dtype string": (dict(dtype="float64"), TypeError, "argument 'dtype' must be torch.float32 or torch.float64"),

@@ -11,6 +11,8 @@ settings, ``--sigmas`` those of the synthetic ones (realpair estimates its noise
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import shlex
 import sys
 import tempfile
 import time
@@ -29,6 +31,17 @@ SIGMA_RANGE = (1e-6, 100.0)
 # Jacobians (the paper uses 1000).
 MIN_TRIALS, MAX_TRIALS = 10, 100_000
 NEED_NOISE = ("epipoles", "motion")
+# The optional packages (the "experiments" extra) each run imports, by import name: the figures'
+# matplotlib for every experiment, tqdm for the progress bars, and realpair's image pair and
+# matcher; with their PyPI names for the message.
+NEEDS = {"realpair": ("cv2", "skimage")}
+PYPI_NAMES = {"cv2": "opencv-python-headless", "skimage": "scikit-image"}
+
+
+def _missing_packages(names, progress: bool):
+    """The packages the chosen experiments import that are not installed (found without importing)."""
+    modules = ["matplotlib", *(["tqdm"] if progress else []), *(m for name in names for m in NEEDS.get(name, ()))]
+    return [PYPI_NAMES.get(m, m) for m in dict.fromkeys(modules) if importlib.util.find_spec(m) is None]
 
 
 def _sigmas(text: str):
@@ -98,6 +111,12 @@ def main(argv=None) -> int:
             pass
     except OSError as e:
         parser.error(f"argument --out: cannot write to {str(args.out)!r}: {e.strerror or e}")
+    missing = _missing_packages(names, not args.no_progress)
+    if missing:  # found at the end of a run (minutes in), with a traceback and no report
+        parser.error(f"{args.experiment} needs the package{'s' if len(missing) > 1 else ''} "
+                     f"{', '.join(missing)}, not installed: pip install -e '.[experiments]' (or pip install {' '.join(missing)})")
+    # a run that stops part-way (a SettingsError) must not leave an earlier run's report beside new CSVs
+    (args.out / "report.md").unlink(missing_ok=True)
     progress = _progress(not args.no_progress)
     start = time.perf_counter()
     sections, timings = [], []
@@ -113,7 +132,7 @@ def main(argv=None) -> int:
         timings.append(f"{name} {time.perf_counter() - t0:.0f} s")
         sections.append(module.report(result))
     mode = "quick" if args.quick else "full"
-    command = " ".join(argv if argv is not None else sys.argv[1:])
+    command = shlex.join(argv if argv is not None else sys.argv[1:])  # quoted: it can be pasted into a shell
     header = [
         "# torch_svdjac — paper reproductions",
         "",

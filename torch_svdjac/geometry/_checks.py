@@ -110,6 +110,25 @@ def check_weights(weights, points: Tensor, op: str) -> None:
     check_finite(weights, "weights", op)
 
 
+def check_covariance(cov: Tensor, name: str, op: str) -> None:
+    """ValueError where a covariance ``(*batch, D, D)`` is clearly not one: asymmetric beyond
+    rounding (|C − Cᵀ| > 1e-4 max|C|, the rule of :mod:`torch_svdjac.uncertainty`) or with an
+    eigenvalue below −√eps · λ_max (rounding in J Λ Jᵀ leaves ~eps; a negated or mistyped
+    covariance gives −λ_max). Called after the finiteness check."""
+    if cov.numel() == 0:
+        return
+    C = values(cov)
+    size = C.abs().amax((-2, -1))
+    asymmetric = (C - C.mT).abs().amax((-2, -1)) > 1e-4 * size
+    if bool(asymmetric.any()):
+        raise ValueError(f"{op}(): argument '{name}' is not symmetric{_where(asymmetric)}")
+    evals = torch.linalg.eigvalsh(0.5 * (C + C.mT))
+    indefinite = evals[..., 0] < -(torch.finfo(C.dtype).eps ** 0.5) * evals[..., -1].clamp_min(0)
+    if bool(indefinite.any()):
+        raise ValueError(f"{op}(): argument '{name}' is not positive semi-definite{_where(indefinite)} "
+                         "(a covariance has no negative eigenvalues)")
+
+
 def check_nonzero(x: Tensor, name: str, op: str) -> Tensor:
     """The max-abs scale ``(*batch)`` of the matrices ``x (*batch, m, n)``; ValueError if one is zero."""
     zero = values(x).abs().amax((-2, -1)) == 0

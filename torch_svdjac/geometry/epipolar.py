@@ -17,7 +17,7 @@ from ..autograd import _plain_eager
 from ..linalg import svd
 from ..uncertainty import _check_int
 from ._checks import check_finite as _check_finite
-from ._checks import check_float, check_nonzero, check_weights, first_bad, mapped_by_vmap, values, values_of
+from ._checks import check_covariance, check_float, check_nonzero, check_weights, first_bad, mapped_by_vmap, values, values_of
 from ._checks import eager_under_compile as _eager_under_compile
 from ._checks import empty as _empty
 
@@ -118,11 +118,37 @@ def _homogeneous(points: Tensor) -> Tensor:
 def normalize_fundamental(F: Tensor) -> Tensor:
     """The gauge of every F here: ``||F||_F = 1`` and its entry of largest magnitude positive.
 
+    ``F (..., 3, 3)`` (any matrices, in fact). F is defined up to scale, and no rule for the
+    sign is continuous everywhere: this one flips the whole matrix where the two entries of
+    largest magnitude are equal with opposite signs, which is exactly the case for rectified
+    stereo (R = I, t along x: F ∝ [[0, 0, 0], [0, 0, -1], [0, 1, 0]]), where noise decides the
+    sign of each estimate. Covariances from this library describe F on the branch of its
+    estimate; compare estimates after aligning them, ``F̂ · sign(<F̂, F>)``, or through
+    sign-invariant quantities (epipoles, residuals ``x2ᵀ F x1`` up to sign, ``F ⊗ F``).
+
+    Raises:
+        TypeError: ``F`` is not a float32 or float64 tensor.
+        ValueError: fewer than 2 dims, non-finite values or a zero matrix (the message names the
+            batch index).
+
     Example:
         >>> normalize_fundamental(torch.tensor([[0.0, -4.0], [3.0, 0.0]]))
         tensor([[-0.0000,  0.8000],
                 [-0.6000, -0.0000]])
     """
+    check_float(F, "F", "normalize_fundamental")
+    if F.dim() < 2:
+        raise ValueError(f"normalize_fundamental(): argument 'F' must have shape (..., 3, 3), got {tuple(F.shape)}")
+    _check_finite(F, "F", "normalize_fundamental", F.dim() - 2)
+    check_nonzero(F, "F", "normalize_fundamental")
+    return _normalize(F)
+
+
+def _normalize(F: Tensor) -> Tensor:
+    """:func:`normalize_fundamental` without the checks. F is first divided by its (detached)
+    max-abs entry, which changes neither the result nor its derivatives but keeps the norm's
+    squares from under- or overflowing (F ~ 1e-200 gave NaN)."""
+    F = F / F.detach().abs().amax((-2, -1), keepdim=True).clamp_min(torch.finfo(F.dtype).tiny)
     F = F / F.flatten(-2).norm(dim=-1)[..., None, None]
     flat = F.flatten(-2)
     sign = torch.sign(torch.gather(flat, -1, flat.detach().abs().argmax(-1, keepdim=True)))
@@ -173,7 +199,7 @@ def _eight_point(points1: Tensor, points2: Tensor, weights: Optional[Tensor]) ->
     """fundamental_8point without the argument checks (so that torch.func.vmap can map it)."""
     A, T1, T2 = _design(points1, points2, weights)
     Fn = _rank2(_null_vector(A).reshape(*A.shape[:-2], 3, 3))
-    return normalize_fundamental(T2.mT @ Fn @ T1)
+    return _normalize(T2.mT @ Fn @ T1)
 
 
 def _null_vector(A: Tensor) -> Tensor:
@@ -227,7 +253,11 @@ def fundamental_with_covariance(
     With ``refine=True`` the 8-point estimate is refined by Levenberg–Marquardt on the (weighted)
     Sampson distances, and ``Λ_F`` comes from the implicit-function theorem at the minimum
     (Csurka et al. 1997): ``dθ/dx = −H⁺ ∂²C/∂θ∂x`` with ``H = ∂²C/∂θ²`` (rank 7, pseudo-inverse),
-    all second derivatives by ``torch.func`` through :func:`torch_svdjac.svd`.
+    all second derivatives by ``torch.func`` through :func:`torch_svdjac.svd`. A limitation of
+    the Sampson distance: a noise-free correspondence exactly at both epipoles (a point on the
+    baseline) makes its numerator and denominator both vanish, and the 0/0 enters H as a
+    spurious, huge term (one such point in the paper's §3.2 scene gave a trace 6× below the
+    Monte-Carlo one); at noisy points the covariance is right (1.12e-5 against 1.12e-5).
 
     Args:
         points1, points2: ``(B, N, 2)`` pixels; sigma: noise std in pixels; weights: ``(B, N)``;
@@ -291,7 +321,7 @@ def _rank2(F: Tensor) -> Tensor:
 def _refined_F(theta: Tensor, p1: Tensor, p2: Tensor, w: Optional[Tensor]) -> Tensor:
     """F (9,) from θ, the rank-2 matrix in Hartley-normalised coordinates of (p1, p2)."""
     T1, T2 = _normalizing_transform(p1, w), _normalizing_transform(p2, w)
-    return normalize_fundamental(T2.mT @ _rank2(theta.reshape(3, 3)) @ T1).flatten()
+    return _normalize(T2.mT @ _rank2(theta.reshape(3, 3)) @ T1).flatten()
 
 
 def _sampson_distances(F: Tensor, p1: Tensor, p2: Tensor) -> Tensor:
@@ -416,6 +446,7 @@ def _check_F(F: Tensor, cov_F: Tensor, op: str, names=("F", "cov_F")) -> None:
         raise TypeError(f"{op}(): argument '{names[1]}' must have the dtype of '{names[0]}' ({F.dtype}), got {cov_F.dtype}")
     _check_finite(F, names[0], op)
     _check_finite(cov_F, names[1], op)
+    check_covariance(cov_F, names[1], op)
     check_nonzero(F, names[0], op)
 
 

@@ -22,7 +22,7 @@ from ..linalg import svd
 from ..uncertainty import _check_int
 from ._checks import check_finite as _check_finite
 from ._checks import check_float as _check_float
-from ._checks import check_invertible
+from ._checks import check_covariance, check_invertible
 from ._checks import empty as _empty
 from ._checks import check_nonzero as _check_nonzero
 from ._checks import first_bad as _first_bad
@@ -125,13 +125,16 @@ def self_calibrate(
         cov_Fs: ``(B, P, 9, 9)`` their covariances, or None.
         image_size: ``(width, height)``; parameters are scaled by the width, and the default
             start is f = width, principal point at the centre.
-        init: ``(B, 3, 3)`` or ``(3, 3)`` starting intrinsics (finite, positive focal lengths).
+        init: ``(B, 3, 3)`` or ``(3, 3)`` starting intrinsics, read as ``K / K[2, 2]`` (K is
+            defined up to scale; finite and invertible, with positive focal lengths after that
+            division). Its skew and the other entries below the diagonal are not read.
         iterations: at most this many Levenberg–Marquardt steps (an int >= 0).
 
     Raises:
         TypeError: a tensor argument that is not a float32 or float64 tensor, ``cov_Fs`` of another
             dtype than ``Fs``, ``image_size`` not a pair of numbers, ``iterations`` not an int.
         ValueError: a wrong shape, non-finite ``Fs``, ``cov_Fs`` or ``init``, a zero F or one of rank below 2, a
+            ``cov_Fs`` that is not symmetric positive semi-definite, a singular ``init``, a
             non-positive ``image_size`` or starting focal length, negative ``iterations``,
             residuals that are not finite at the start (a degenerate F), or (float64) Fs whose
             residuals do not determine K at the start (pure translations, a repeated F).
@@ -161,37 +164,50 @@ def self_calibrate(
         if cov_Fs.dtype != Fs.dtype:
             raise TypeError(f"{op}(): arguments 'Fs' ({Fs.dtype}) and 'cov_Fs' ({cov_Fs.dtype}) must have the same dtype")
     _check_finite(Fs, "Fs", op, 2)
-    _check_nonzero(Fs, "Fs", op)
+    F_scale = _check_nonzero(Fs, "Fs", op)
     _check_rank2(Fs, op, ties=False, name="Fs", consequence="the Kruppa equations need its two non-zero singular values")
     if cov_Fs is not None:
         _check_finite(cov_Fs, "cov_Fs", op, 2)
+        check_covariance(cov_Fs, "cov_Fs", op)
     if (not isinstance(image_size, (tuple, list)) or len(image_size) != 2
             or not all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in image_size)):
         raise TypeError(f"{op}(): argument 'image_size' must be a pair (width, height) of numbers, got {image_size!r}")
     if not all(0 < v < math.inf for v in image_size):
         raise ValueError(f"{op}(): argument 'image_size' must be two finite positive numbers, got {image_size!r}")
     iterations = _check_int(iterations, "iterations", op, 0)
+    B, P = Fs.shape[:2]
+    if init is not None:
+        _check_float(init, "init", op)
+        if init.shape not in ((3, 3), (B, 3, 3)):
+            raise ValueError(f"{op}(): argument 'init' must have shape (3, 3) or (B, 3, 3) = {(B, 3, 3)}, got {tuple(init.shape)}")
+        _check_finite(init, "init", op, init.dim() - 2)
+        check_invertible(init, "init", op)
     inputs = [t for t in (Fs, cov_Fs, init) if t is not None]
     if torch.is_grad_enabled() and any(t.requires_grad for t in inputs):
         raise NotImplementedError(
             "self_calibrate(): gives no gradients (its iteration runs without autograd, so K would come out "
             "as a constant); call it under torch.no_grad(), or on detached Fs"
         )
-    B, P = Fs.shape[:2]
     width, height = image_size
     scale = float(width)
     if init is None:
         theta = torch.tensor([width, width, width / 2, height / 2], dtype=Fs.dtype, device=Fs.device).expand(B, 4) / scale
     else:
-        _check_float(init, "init", op)
-        if init.shape not in ((3, 3), (B, 3, 3)):
-            raise ValueError(f"{op}(): argument 'init' must have shape (3, 3) or (B, 3, 3) = {(B, 3, 3)}, got {tuple(init.shape)}")
-        _check_finite(init, "init", op, init.dim() - 2)
+        # K is defined up to scale (ω = A Aᵀ enters the residuals as a ratio): read it as K / K[2, 2]
         A0 = init.to(dtype=Fs.dtype, device=Fs.device).expand(B, 3, 3)
+        A0 = A0 / A0[:, 2:, 2:]
         theta = torch.stack([A0[:, 0, 0], A0[:, 1, 1], A0[:, 0, 2], A0[:, 1, 2]], -1) / scale
-        if not bool((theta[:, :2] > 0).all()):
-            raise ValueError(f"{op}(): argument 'init' must have positive focal lengths K[..., 0, 0] and K[..., 1, 1]")
+        if not bool((theta[:, :2] > 0).all() and torch.isfinite(theta).all()):
+            raise ValueError(f"{op}(): argument 'init' must have K[..., 2, 2] != 0 and focal lengths K[..., 0, 0] and "
+                             "K[..., 1, 1] of the sign of K[..., 2, 2]")
     theta = theta.clone()
+    # The minimiser is invariant to the scale of each F and to a common scale of each problem's
+    # covariances: both are taken out (as constants), so that neither |F| nor the weights
+    # under- or overflow (Fs ~ 1e-200, covariances ~ 1e50 had stopped the iteration at its start).
+    Fs = Fs / F_scale[..., None, None]
+    if cov_Fs is not None:
+        cov_Fs = cov_Fs / (F_scale * F_scale)[..., None, None]
+        cov_Fs = cov_Fs / cov_Fs.abs().amax((1, 2, 3), keepdim=True).clamp_min(torch.finfo(Fs.dtype).tiny)
     aspect = height / width
     Fflat = Fs.flatten(-2)  # (B, P, 9)
 
@@ -201,8 +217,12 @@ def self_calibrate(
     def weights(th: Tensor, Fb: Tensor, Cb: Tensor) -> Tensor:
         """1/σ per residual from Eq. 10 with ∂π/∂F by jacrev through the SVD."""
         J = torch.func.vmap(torch.func.jacrev(_residuals_one), in_dims=(0, None))(Fb, _intrinsics(th, scale))  # (P, 3, 9)
-        var = (J @ Cb @ J.mT).diagonal(dim1=-2, dim2=-1)
-        return var.flatten().clamp_min(torch.finfo(Fs.dtype).tiny).rsqrt()
+        var = (J @ Cb @ J.mT).diagonal(dim1=-2, dim2=-1).flatten()
+        # a residual of (rounding-level) zero variance weighs 1/√eps more than the largest one,
+        # not 1/√tiny (the rounding of J Λ Jᵀ is ~eps · max)
+        floor = (torch.finfo(Fs.dtype).eps * var.amax()).clamp_min(torch.finfo(Fs.dtype).tiny)
+        w = var.clamp_min(floor).rsqrt()
+        return w / w.amax()  # a common factor changes nothing but keeps r · w from overflowing
 
     batched_r = torch.func.vmap(residuals)
     batched_J = torch.func.vmap(torch.func.jacfwd(residuals))
@@ -236,7 +256,9 @@ def self_calibrate(
                 first = False
             H, g = J.mT @ J, J.mT @ r.unsqueeze(-1)
             cost = (r * r).sum(-1)
-            step = torch.linalg.solve(H + lam[:, None, None] * torch.diag_embed(H.diagonal(dim1=-2, dim2=-1) + 1e-12), -g).squeeze(-1)
+            Hd = H.diagonal(dim1=-2, dim2=-1)
+            Hd = Hd + 1e-12 * Hd.amax(-1, keepdim=True)  # a relative floor: the step is invariant to the weights' scale
+            step = torch.linalg.solve(H + lam[:, None, None] * torch.diag_embed(Hd), -g).squeeze(-1)
             trial = theta + step
             r_new = batched_r(trial, Fflat) * w
             # The residuals tend to a limit as K grows (they are ratios of quadratic forms in

@@ -18,7 +18,7 @@ from ._checks import check_finite as _check_finite
 from ._checks import check_float, check_invertible, check_weights, first_bad, values
 from ._checks import eager_under_compile as _eager_under_compile
 from ._checks import empty as _empty
-from .epipolar import _check_F, _check_rank2, normalize_fundamental
+from .epipolar import _check_F, _check_rank2, _normalize
 from .scenes import skew
 
 __all__ = [
@@ -47,7 +47,7 @@ class RelativePose(NamedTuple):
 
 def _essential(Fflat: Tensor, K1: Tensor, K2: Tensor) -> Tensor:
     # scale gauge: ||E||_F = √2 (s_1 = s_2 = 1 for an exact essential matrix), largest entry positive
-    return (2.0**0.5) * normalize_fundamental(K2.mT @ Fflat.reshape(3, 3) @ K1).flatten()
+    return (2.0**0.5) * _normalize(K2.mT @ Fflat.reshape(3, 3) @ K1).flatten()
 
 
 def essential_from_fundamental_with_covariance(F: Tensor, cov_F: Tensor, K1: Tensor, K2: Tensor) -> Tuple[Tensor, Tensor]:
@@ -61,7 +61,8 @@ def essential_from_fundamental_with_covariance(F: Tensor, cov_F: Tensor, K1: Ten
         ``E (B, 3, 3)`` and ``cov_E (B, 9, 9)``.
 
     Raises:
-        ValueError: wrong shapes, non-finite or zero F, an F of rank below 2, singular K1 or K2
+        ValueError: wrong shapes, non-finite or zero F, a cov_F that is not symmetric positive
+            semi-definite, an F of rank below 2, singular K1 or K2
             (the message names the argument and the batch index).
 
     Example:

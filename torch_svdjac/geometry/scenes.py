@@ -140,7 +140,8 @@ def make_scene(
 
     Args:
         epipoles: pixel positions ``(e1, e2)`` to place the epipoles at (forward motion, as in
-            the paper's §3.2: ``((458.123, 384.11), (526, 402))``); the pose is derived from them.
+            the paper's §3.2: ``((458.123, 384.11), (526, 402))``); the pose is derived from them,
+            so ``R`` and ``t`` may not be given with them.
         R, t: the pose instead (``t`` is normalised). Default: a random small rotation and a
             random sideways-and-forward translation.
         depth: range of the points' depth in camera 1 (the baseline is 1).
@@ -168,6 +169,8 @@ def make_scene(
         if not isinstance(epipoles, (tuple, list)) or len(epipoles) != 2:
             raise TypeError(f"make_scene(): argument 'epipoles' must be a pair (e1, e2) of pixel positions, got {epipoles!r}")
         epipoles = tuple(_check_pair(e, "epipoles", "(x, y)") for e in epipoles)
+        if R is not None or t is not None:
+            raise ValueError("make_scene(): argument 'epipoles' fixes the pose: pass either 'epipoles' or 'R' and 't', not both")
     near, far = _check_pair(depth, "depth", "(near, far)")
     if not 0 < near < far:
         raise ValueError(f"make_scene(): argument 'depth' must satisfy 0 < near < far, got {depth!r}")
