@@ -77,10 +77,11 @@ def test_nested_refused(op, layout):
         ALL_OPS[op](A)
 
 
-@pytest.mark.parametrize("path", ["auto", "lapack"])
+@pytest.mark.parametrize("path", ["auto", "lapack", ""])
 def test_kernel_path_from_the_environment(path):
     """SVDJAC_PATH selects the path at import (the subprocess tests of both paths rely on it):
-    the profiler names the kernel that ran (svd_jacobi: the fused one, svd_lapack)."""
+    the profiler names the kernel that ran (svd_jacobi: the fused one, svd_lapack). Set but
+    empty, it counts as unset (it had refused the import)."""
     code = (
         "import torch, torch_svdjac\n"
         "with torch.profiler.profile() as prof:\n"
@@ -90,6 +91,7 @@ def test_kernel_path_from_the_environment(path):
     )
     env = dict(os.environ, SVDJAC_PATH=path)
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    path = path or "auto"
     assert out.stdout.split() == [path, str(path == "auto"), str(path == "lapack")]
 
 
@@ -98,7 +100,7 @@ def test_bad_kernel_path_in_the_environment():
     env = dict(os.environ, SVDJAC_PATH="LAPACK")
     out = subprocess.run([sys.executable, "-c", "import torch_svdjac"], env=env, capture_output=True, text=True)
     assert out.returncode != 0
-    assert "ValueError: the environment variable SVDJAC_PATH must be one of ['auto', 'lapack'] (or unset), got 'LAPACK'" in out.stderr
+    assert "ValueError: the environment variable SVDJAC_PATH must be one of ['auto', 'lapack'] (or unset or empty), got 'LAPACK'" in out.stderr
 
 
 def test_finite_differences_refuse_meta():

@@ -238,9 +238,9 @@ def _svd_with_jacobian_vmap(info, in_dims, A, tol):
 
 
 def _path_from_environment() -> str:
-    path = os.environ.get("SVDJAC_PATH", "auto")
+    path = os.environ.get("SVDJAC_PATH") or "auto"  # set but empty (SVDJAC_PATH= python ...) counts as unset
     if path not in _PATHS:
-        raise ValueError(f"the environment variable SVDJAC_PATH must be one of {sorted(_PATHS)} (or unset), got {path!r}")
+        raise ValueError(f"the environment variable SVDJAC_PATH must be one of {sorted(_PATHS)} (or unset or empty), got {path!r}")
     return path
 
 
