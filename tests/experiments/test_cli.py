@@ -25,7 +25,16 @@ def test_epipoles_tiny(tmp_path):
             assert 0.6 <= float(r[key]) <= 0.92, (key, r[key])
         for key in ("e1_trace_ratio_noisy", "e2_trace_ratio_noisy"):
             assert 0.6 <= float(r[key]) <= 1.6, (key, r[key])
+        # every trial at its own F: the truth inside its own ellipse (binomial std 0.035 at 150
+        # trials; a covariance half or twice the right size gives 0.50 or 0.94), the trace ratio's median
+        for key in ("e1_own_ellipse_coverage", "e2_own_ellipse_coverage"):
+            assert 0.62 <= float(r[key]) <= 0.88, (key, r[key])
+        for key in ("e1_trace_ratio_draws_median", "e2_trace_ratio_draws_median"):
+            assert 0.7 <= float(r[key]) <= 1.4, (key, r[key])
+        for key in ("e1_trace_ratio_draws_above_1", "e2_trace_ratio_draws_above_1"):
+            assert 0.0 <= float(r[key]) <= 1.0, (key, r[key])
     report = (tmp_path / "report.md").read_text()
+    assert "e1 own ellipse" in report
     assert "| 0.25 |" in report and "| 1 |" in report and "epipoles_coverage.png" in report  # (0.25 was "0.2")
 
 

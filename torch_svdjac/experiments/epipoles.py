@@ -5,9 +5,11 @@ correspondences at several σ. For each σ: Monte-Carlo estimates of both epipol
 normalised 8-point algorithm (the paper: a non-linear estimator), the statistical covariance
 (of those estimates) and the analytical one (Eq. 10 through torch_svdjac.svd, Λ_F from the
 8-point algorithm's Jacobian) twice — at the noise-free points (the first-order theory) and,
-as the paper does, at the F of one randomly chosen noisy sample (what a user with one image
-pair gets) — and the fraction of estimates inside each covariance's 75 % ellipse (k = 1.665;
-ideally 0.75).
+as the paper does, at the F of one randomly chosen noisy sample — and the fraction of estimates
+inside each covariance's 75 % ellipse (k = 1.665; ideally 0.75), centred at the mean estimate.
+Over all trials, each with the covariance at its own noisy F (what a user with one image pair
+gets): the fraction whose own ellipse, centred at its estimate, holds the true epipole, and the
+distribution of the trace ratio.
 """
 from __future__ import annotations
 
@@ -39,20 +41,29 @@ def run(sigmas: Sequence[float], trials: int, seed: int, out: Path, progress) ->
         p1 = add_noise(scene.points1, sigma, n_samples=trials, generator=gen)
         p2 = add_noise(scene.points2, sigma, n_samples=trials, generator=gen)
         j = int(torch.randint(trials, (1,), generator=pick))
-        noisy = epipoles_with_covariance(*fundamental_with_covariance(p1[j : j + 1], p2[j : j + 1], sigma=sigma))
+        # the analytical covariance at every trial's own F: the paper's protocol takes draw j;
+        # all draws give its distribution, and whether each draw's own ellipse (centred at its
+        # estimate) holds the true epipole, which is what a user with one image pair relies on
+        every = epipoles_with_covariance(*fundamental_with_covariance(p1, p2, sigma=sigma))
         U, _, Vh = svd(fundamental_8point(p1, p2))
         row = {"sigma": sigma}
-        for name, e, cov, cov_noisy in (
-            ("e1", Vh[:, 2], analytical.cov_e1[0], noisy.cov_e1[0]),
-            ("e2", U[:, :, 2], analytical.cov_e2[0], noisy.cov_e2[0]),
+        for name, e, cov, cov_every, est, truth in (
+            ("e1", Vh[:, 2], analytical.cov_e1[0], every.cov_e1, every.e1, analytical.e1[0]),
+            ("e2", U[:, :, 2], analytical.cov_e2[0], every.cov_e2, every.e2, analytical.e2[0]),
         ):
             px = e[:, :2] / e[:, 2:]
-            mean, stat = px.mean(0), torch.cov(px.T)
+            mean, stat = px.mean(0), torch.cov(px.T)  # ellipses centred at the mean estimate (Eq. 14's E[y])
+            ratios = cov_every.diagonal(dim1=-2, dim2=-1).sum(-1) / stat.trace()
+            d = truth - est
+            own = (d[:, None, :] @ torch.linalg.solve(cov_every, d[:, :, None])).flatten() <= chi2_radius(0.75, 2) ** 2
             row[f"{name}_statistical"] = coverage(px, mean, stat)
             row[f"{name}_analytical"] = coverage(px, mean, cov)
             row[f"{name}_trace_ratio"] = float(cov.trace() / stat.trace())
-            row[f"{name}_analytical_noisy"] = coverage(px, mean, cov_noisy)
-            row[f"{name}_trace_ratio_noisy"] = float(cov_noisy.trace() / stat.trace())
+            row[f"{name}_analytical_noisy"] = coverage(px, mean, cov_every[j])
+            row[f"{name}_trace_ratio_noisy"] = float(ratios[j])
+            row[f"{name}_trace_ratio_draws_median"] = float(ratios.median())
+            row[f"{name}_trace_ratio_draws_above_1"] = float((ratios > 1).double().mean())
+            row[f"{name}_own_ellipse_coverage"] = float(own.double().mean())
             clouds[(name, sigma)] = (px, mean, stat, cov)
         rows.append(row)
     write_rows(rows, out / "epipoles.csv")
@@ -77,6 +88,7 @@ def _figures(rows, clouds, out: Path) -> List[str]:
         ax.plot(sig, [r[f"{e}_statistical"] for r in rows], "o-", label="statistical")
         ax.plot(sig, [r[f"{e}_analytical"] for r in rows], "s-", label="analytical (Eq. 10), noise-free F")
         ax.plot(sig, [r[f"{e}_analytical_noisy"] for r in rows], "^:", label="analytical, one noisy F (the paper's)")
+        ax.plot(sig, [r[f"{e}_own_ellipse_coverage"] for r in rows], "d-.", label="truth in each trial's own ellipse")
         ax.axhline(0.75, color="grey", lw=0.8, ls="--")
         ax.set(xlabel="noise σ (pixels)", ylabel="fraction inside the 75 % ellipse", title=e, ylim=(0.4, 1.0))
         ax.legend()
@@ -127,6 +139,22 @@ def report(result: Dict) -> str:
         for e in ("e1", "e2"):
             cells += [f"{r[f'{e}_statistical']:.3f}", f"{r[f'{e}_analytical']:.3f}", f"{r[f'{e}_analytical_noisy']:.3f}",
                       f"{r[f'{e}_trace_ratio']:.2f}", f"{r[f'{e}_trace_ratio_noisy']:.2f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Ellipses above are centred at the mean of the estimates (Eq. 14's E[y]). Over all trials, each "
+        "with the analytical covariance at its own noisy F: the fraction of trials whose own 75 % ellipse, "
+        "centred at its estimate, holds the true epipole (ideally 0.75), and the distribution of the trace "
+        "ratio (its median, and the fraction of trials above 1).",
+        "",
+        "| σ (px) | e1 own ellipse | e1 median trace ratio | e1 ratio > 1 | e2 own ellipse | e2 median trace ratio | e2 ratio > 1 |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in result["rows"]:
+        cells = [f"{r['sigma']:g}"]
+        for e in ("e1", "e2"):
+            cells += [f"{r[f'{e}_own_ellipse_coverage']:.3f}", f"{r[f'{e}_trace_ratio_draws_median']:.2f}",
+                      f"{r[f'{e}_trace_ratio_draws_above_1']:.2f}"]
         lines.append("| " + " | ".join(cells) + " |")
     lines += [""] + [f"![{name}]({name})" for name in result["figures"]] + [""]
     return "\n".join(lines)

@@ -325,7 +325,8 @@ def _verdict(result: Dict, k: Dict[int, float]) -> str:
         f"for e1, {a['e2']['d']:.2f} ({a['e2']['p']:.2g}) for e2, {a['d_R']:.2f} ({a['p_R']:.2g}) for R, {a['d_t']:.2f} "
         f"({a['p_t']:.2g}) for t and **{a['d_joint']:.2f} (p = {a['p_joint']:.2g}) for (R, t) jointly**: "
         + (f"inside the 75 % region only for {', '.join(inside)}. " if inside else "outside every 75 % region. ")
-        + f"Not bad luck: the bootstrap finds the first-order covariance about the right size, if anything small (trace "
+        + f"Not bad luck: the bootstrap (of the 8-point estimator; the refined F's analytical covariance is of "
+        f"nearly the same size) finds the first-order covariance about the right size, if anything small (trace "
         f"ratios {b['omega_trace_ratio']:.2f} for ω, {b['t_trace_ratio']:.2f} for t; the noise is heavy-tailed and "
         f"heteroscedastic), and scaled up to the bootstrap's size it still puts the truth at d = {d_boot:.2f} "
         f"(p = {_pvalue(d_boot, 5):.2g}). The 'ground truth' is itself off by more than the covariance, because the pair "

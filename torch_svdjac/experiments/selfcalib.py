@@ -7,7 +7,7 @@ normalised 8-point algorithm gives each F with its covariance Λ_F (Eq. 10 throu
 torch_svdjac.svd), and :func:`~torch_svdjac.geometry.self_calibrate` recovers the four
 intrinsics twice — with the residuals weighted by their variances from ∂π/∂F Λ_F ∂π/∂Fᵀ (Eq. 12)
 and unweighted — each as one batched call over all the trials of a noise level. Reported: mean
-and standard deviation (and median) of the relative errors of fx, fy, cx, cy.
+and standard deviation (and median) of the absolute relative errors |p̂ − p| / p of fx, fy, cx, cy.
 """
 from __future__ import annotations
 
@@ -99,7 +99,7 @@ def _figures(rows, out: Path) -> List[str]:
                 ax = axes[row_i, col]
                 for mode, style in (("weighted", "o-"), ("unweighted", "s--")):
                     ax.plot(sig, [r[f"{p}_{mode}_{stat}"] for r in rows], style, ms=3, label=f"{mode}")
-                ax.set(title=f"{p}: {stat} of the relative error", xlabel="noise σ (pixels)")
+                ax.set(title=f"{p}: {stat} of the absolute relative error", xlabel="noise σ (pixels)")
                 ax.legend()
         fig.suptitle(f"Self-calibration, {title}: with vs without the covariances")
         fig.tight_layout()
@@ -119,7 +119,7 @@ def report(result: Dict) -> str:
         f"displacements with {s['rotation_deg']:g}° rotations about different axes; {s['points']} random points "
         f"per displacement and trial; {s['trials']} trials per noise level; seed {s['seed']}. F by the normalised "
         "8-point algorithm with Λ_F from Eq. 10; intrinsics from the simplified Kruppa equations by batched "
-        "Levenberg–Marquardt from f = 640, principal point at the image centre. Mean relative error "
+        "Levenberg–Marquardt from f = 640, principal point at the image centre. Mean absolute relative error |p̂ − p| / p "
         "weighted / unweighted (ratio < 1: the covariances help):",
         "",
         "| σ (px) | fx w / u | fy w / u | cx w / u | cy w / u |",
