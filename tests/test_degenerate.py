@@ -185,3 +185,57 @@ def test_reconstruction_at_a_repeated_value_misses_the_split_direction(seed):
     for dA in (torch.randn(3, 3, generator=gen, dtype=torch.float64), missed / split):  # the split direction too
         fd = aligned_central_difference(projector, torch_svdjac.svd, A, dA)
         torch.testing.assert_close((gp * dA).sum(), fd, atol=1e-7, rtol=0)
+
+
+def _mp_projector_gradient(A: torch.Tensor, G: torch.Tensor, cluster: int, digits: int = 50) -> torch.Tensor:
+    """d⟨G, U_c U_cᵀ⟩/dA (U_c: the first ``cluster`` left singular vectors) by central differences
+    at ``digits`` digits (mpmath's SVD): an independent reference, whatever the gap inside the cluster."""
+    import mpmath
+
+    with mpmath.workdps(digits):
+        M, N = A.shape
+        base = [[mpmath.mpf(float(x)) for x in row] for row in A.tolist()]
+        h = mpmath.mpf(10) ** (-digits // 2)
+
+        def loss(rows):
+            U, _, _ = mpmath.svd_r(mpmath.matrix(rows), full_matrices=False)
+            return sum(float(G[a, b]) * sum(U[a, k] * U[b, k] for k in range(cluster)) for a in range(M) for b in range(M))
+
+        grad = torch.zeros(M, N, dtype=torch.float64)
+        for i in range(M):
+            for j in range(N):
+                plus = [row[:] for row in base]
+                minus = [row[:] for row in base]
+                plus[i][j] += h
+                minus[i][j] -= h
+                grad[i, j] = float((loss(plus) - loss(minus)) / (2 * h))
+    return grad
+
+
+@pytest.mark.parametrize("gap_over_tol", [3.0, 30.0])
+def test_close_pair_projector_gradient_and_a_wider_tolerance(gap_over_tol):
+    """A loss invariant inside a close pair (its projector) just above the default tolerance: the
+    pair's 1/gap coupling multiplies a numerator that vanishes in exact arithmetic but is rounding
+    in practice, so the gradient carries a relative error of order eps·s_max/gap (README: which
+    derivatives are exact); torch's does too. A degenerate_tol above the gap truncates that
+    coupling, which such a loss does not see, and the gradient is exact. Reference: mpmath."""
+    eps = torch.finfo(torch.float64).eps
+    tau = 8 * 3 * eps
+    gen = torch.Generator().manual_seed(3)
+    A = with_spectrum(gen, [1.0, 1.0 - gap_over_tol * tau, 0.4], 3, 3)
+    s = torch.linalg.svdvals(A)
+    gap = float(s[0] - s[1])
+    assert 0.5 * gap_over_tol * tau < gap < 2 * gap_over_tol * tau  # above the default tolerance
+    G = torch.randn(3, 3, generator=gen, dtype=torch.float64)
+    G = G + G.T
+    truth = _mp_projector_gradient(A, G, 2)
+
+    def grad(tol):
+        X = A.clone().requires_grad_()
+        U, _, _ = torch_svdjac.svd(X, degenerate_tol=tol)
+        return torch.autograd.grad((G * (U[:, :2] @ U[:, :2].T)).sum(), X)[0]
+
+    scale = float(truth.abs().max())
+    default_error = float((grad(None) - truth).abs().max()) / scale
+    assert default_error < 10 * eps * float(s[0]) / gap  # the documented size: up to ~4 eps s_max / gap
+    assert float((grad(eps**0.5 * float(s[0])) - truth).abs().max()) < 1e-12 * scale
