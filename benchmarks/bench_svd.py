@@ -4,7 +4,8 @@
     python benchmarks/bench_svd.py --quick         # B = 10^3 and 10^4 only
     python benchmarks/bench_svd.py --full          # adds B = 10^6 for the small sizes
 
-Both run in the same process on the same inputs; times are medians, printed as ns per
+Both run in the same process on the same inputs, alternating in three rounds
+(timing.compare); times are medians, printed as ns per
 matrix, and "x" is torch / torch_svdjac (> 1: torch_svdjac is faster); "single" rows time
 one unbatched matrix per call. forward+backward pulls random cotangents of (U, S, Vh) back
 with torch.autograd.grad (inputs have distinct singular values, where torch's backward is
@@ -13,7 +14,7 @@ defined); forward+jvp uses torch.func.jvp.
 import argparse
 
 import torch
-from timing import timeit
+from timing import compare
 
 import torch_svdjac
 
@@ -59,8 +60,9 @@ def main():
             ours, theirs = cases(torch_svdjac.svd, A, dA, cot), cases(torch_svd, A, dA, cot)
             cells = []
             reps = 30 if b else 2000  # a single small call takes microseconds
-            for mode in ours:
-                t_ours, t_theirs = timeit(ours[mode], budget=0.5, max_reps=reps), timeit(theirs[mode], budget=0.5, max_reps=reps)
+            for mode in ours:  # the two alternate in rounds (timing.compare), so that changing load hits both
+                t = compare({"ours": ours[mode], "torch": theirs[mode]}, budget=0.5, max_reps=reps)
+                t_ours, t_theirs = t["ours"], t["torch"]
                 cells.append(f"{t_theirs / (b or 1) * 1e9:9.0f} / {t_ours / (b or 1) * 1e9:8.0f} = {t_theirs / t_ours:5.1f}x")
             print(f"{str(dtype).split('.')[-1]:>8} {n:>4} {b or 'single':>8} | " + " | ".join(cells), flush=True)
 

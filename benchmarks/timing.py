@@ -24,7 +24,12 @@ def _runs(fn, budget, min_reps, max_reps, warmup):
 
 
 def compare(fns, rounds=3, budget=1.0, min_reps=3, max_reps=60, warmup=0.05):
-    """Median wall times of several functions, measured in `rounds` rounds: each round warms
+    """Median wall times of several functions: :func:`compare_runs`, each list's median."""
+    return {name: statistics.median(ts) for name, ts in compare_runs(fns, rounds, budget, min_reps, max_reps, warmup).items()}
+
+
+def compare_runs(fns, rounds=3, budget=1.0, min_reps=3, max_reps=60, warmup=0.05):
+    """Wall times (lists) of several functions, measured in `rounds` rounds: each round warms
     each function up (one call, then until `warmup` seconds) and times a block of its runs
     (budget / rounds seconds, at least min_reps runs). On a shared machine, load that comes
     and goes then falls on all functions alike instead of on whichever ran at that moment.
@@ -34,4 +39,4 @@ def compare(fns, rounds=3, budget=1.0, min_reps=3, max_reps=60, warmup=0.05):
     for _ in range(rounds):
         for name, fn in fns.items():
             times[name] += _runs(fn, budget / rounds, min_reps, max(min_reps, max_reps // rounds), warmup)
-    return {name: statistics.median(ts) for name, ts in times.items()}
+    return times

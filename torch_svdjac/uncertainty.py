@@ -37,6 +37,14 @@ def _split_jacobian(jacobian: Tensor, n_in: int, batch_dims: int) -> Tensor:
     return jacobian.reshape(*batch, math.prod(rest[:split]), n_in)
 
 
+def _sandwich(J: Tensor, C: Tensor) -> Tensor:
+    """``J C Jᵀ`` (Eq. 10), made exactly symmetric: in floating point the product is symmetric
+    only to rounding (float32 pose covariances: up to 6e-4 of their largest entry), which checks
+    of symmetry downstream would refuse."""
+    X = J @ C @ J.mT
+    return 0.5 * (X + X.mT)
+
+
 def _check_int(value, name: str, op: str, low: int, high: Optional[int] = None) -> int:
     """An integer argument in [low, high]: TypeError for a non-integer type (bool included),
     ValueError outside the range."""
@@ -128,7 +136,7 @@ def propagate_covariance(jacobian: Tensor, cov: Tensor, *, batch_dims: int = 0) 
             f"{tuple(cov.shape[:batch_dims])} differ (batch_dims = {batch_dims})"
         )
     J = _split_jacobian(jacobian, cov.shape[-1], batch_dims)
-    return J @ cov @ J.mT
+    return _sandwich(J, cov)
 
 
 def covariance_of(
@@ -180,7 +188,7 @@ def covariance_of(
     # under forward mode torch can promote a float32 tangent to float64 (a 0-dim tensor times a
     # Python float): the Jacobian takes x's dtype
     J = transform(fn)(x).reshape(y.numel(), x.numel()).to(cov_x.dtype)
-    return y, J @ cov_x @ J.mT
+    return y, _sandwich(J, cov_x)
 
 
 def _check_probability(p, op: str) -> None:

@@ -150,7 +150,9 @@ def test_refined_covariance_monte_carlo():
     samples = []
     for _ in range(120):
         p1, p2 = add_noise(s.points1, sigma, generator=gen), add_noise(s.points2, sigma, generator=gen)
-        samples.append(_refined_F(_refine_theta(p1, p2, None, 10), p1, p2, None))
+        theta, converged = _refine_theta(p1, p2, None, 100)
+        assert converged
+        samples.append(_refined_F(theta, p1, p2, None))
     samples = torch.stack(samples)
     d = cov[0].diagonal().sqrt()
     frac = coverage((samples - samples.mean(0)) / d, torch.zeros(9, dtype=F.dtype), cov[0] / d / d[:, None], 0.75, rank=7)
@@ -199,7 +201,7 @@ def test_bad_covariance_arguments():
     with pytest.raises(NotImplementedError, match="refine=True gives no gradients"):
         fundamental_with_covariance(p1.clone().requires_grad_(), p2, refine=True)
     with torch.no_grad():
-        F, cov = fundamental_with_covariance(p1.clone().requires_grad_(), p2, refine=True, iterations=2)
+        F, cov = fundamental_with_covariance(p1.clone().requires_grad_(), p2, refine=True)
     assert F.shape == (1, 3, 3) and cov.shape == (1, 9, 9)
 
 
@@ -333,8 +335,8 @@ def test_float32_refined_and_long_focal_epipoles():
     s = scene(50, seed=3)
     p1, p2 = add_noise(s.points1, 0.5, generator=torch.Generator().manual_seed(0))[None], s.points2[None]
     with torch.no_grad():
-        F64, C64 = fundamental_with_covariance(p1, p2, sigma=0.5, refine=True, iterations=10)
-        F32, C32 = fundamental_with_covariance(p1.float(), p2.float(), sigma=0.5, refine=True, iterations=10)
+        F64, C64 = fundamental_with_covariance(p1, p2, sigma=0.5, refine=True)
+        F32, C32 = fundamental_with_covariance(p1.float(), p2.float(), sigma=0.5, refine=True)
     assert F32.dtype == torch.float32
     assert float((F32.double() - F64).abs().max()) < 1e-4
     assert float((C32.double() - C64).abs().max() / C64.abs().max()) < 1e-2
@@ -468,3 +470,25 @@ def test_normalize_fundamental_checks_and_scales():
         normalize_fundamental(torch.ones(3, 3, dtype=torch.int64))
     with pytest.raises(ValueError, match=r"argument 'F' must have shape \(..., 3, 3\)"):
         normalize_fundamental(torch.ones(3))
+
+
+def test_refinement_converges_or_says_so():
+    """Forward motion to a distant scene: the Levenberg-Marquardt refinement had alternated between
+    accepted and refused steps, and its default 20 iterations stopped far from the minimum, with
+    a covariance 4-140× too small (seeds 0 and 10 here; 0.26 and 0.04 of the converged trace)
+    and no warning. Now it converges within the default, and a too-small budget warns."""
+    import warnings
+
+    for seed in (0, 10):
+        s = make_scene(n_points=40, epipoles=PAPER_EPIPOLES, depth=(40.0, 100.0), generator=torch.Generator().manual_seed(seed))
+        g = torch.Generator().manual_seed(100 + seed)
+        x1, x2 = add_noise(s.points1, 0.2, generator=g)[None], add_noise(s.points2, 0.2, generator=g)[None]
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # no warning with the default budget
+            F, cov = fundamental_with_covariance(x1, x2, sigma=0.2, refine=True)
+        F_long, cov_long = fundamental_with_covariance(x1, x2, sigma=0.2, refine=True, iterations=1000)
+        torch.testing.assert_close(F, F_long, rtol=0, atol=1e-9)
+        torch.testing.assert_close(cov, cov_long, rtol=1e-6, atol=0)
+        with pytest.warns(RuntimeWarning, match="the Sampson refinement did not converge in 5 iterations") as record:
+            fundamental_with_covariance(x1, x2, sigma=0.2, refine=True, iterations=5)
+        assert record[0].filename == __file__  # it points at the caller, past the compile wrapper

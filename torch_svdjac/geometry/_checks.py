@@ -112,16 +112,18 @@ def check_weights(weights, points: Tensor, op: str) -> None:
 
 def check_covariance(cov: Tensor, name: str, op: str) -> None:
     """ValueError where a covariance ``(*batch, D, D)`` is clearly not one: asymmetric beyond
-    rounding (|C − Cᵀ| > 1e-4 max|C|, the rule of :mod:`torch_svdjac.uncertainty`) or with an
+    rounding (|C − Cᵀ| > 1e-4 max|C| in float64, the rule of :mod:`torch_svdjac.uncertainty`;
+    1e-2 in float32, where J Λ Jᵀ of ill-conditioned pose Jacobians reaches 6e-4) or with an
     eigenvalue below −√eps · λ_max (rounding in J Λ Jᵀ leaves ~eps; a negated or mistyped
     covariance gives −λ_max). Called after the finiteness check."""
     if cov.numel() == 0:
         return
     C = values(cov)
     size = C.abs().amax((-2, -1))
-    asymmetric = (C - C.mT).abs().amax((-2, -1)) > 1e-4 * size
+    asymmetric = (C - C.mT).abs().amax((-2, -1)) > (1e-4 if C.dtype == torch.float64 else 1e-2) * size
     if bool(asymmetric.any()):
-        raise ValueError(f"{op}(): argument '{name}' is not symmetric{_where(asymmetric)}")
+        raise ValueError(f"{op}(): argument '{name}' is not symmetric{_where(asymmetric)} "
+                         "(beyond rounding; if it is a covariance, symmetrise it: 0.5 * (C + C.mT))")
     evals = torch.linalg.eigvalsh(0.5 * (C + C.mT))
     indefinite = evals[..., 0] < -(torch.finfo(C.dtype).eps ** 0.5) * evals[..., -1].clamp_min(0)
     if bool(indefinite.any()):

@@ -7,6 +7,8 @@ differentiable and ``torch.func.jacrev`` gives its Jacobian with respect to the 
 from __future__ import annotations
 
 import math
+import sys
+import warnings
 from typing import NamedTuple, Optional, Tuple
 
 import numpy as np
@@ -15,7 +17,7 @@ from torch import Tensor
 
 from ..autograd import _plain_eager
 from ..linalg import svd
-from ..uncertainty import _check_int
+from ..uncertainty import _check_int, _sandwich
 from ._checks import check_finite as _check_finite
 from ._checks import check_covariance, check_float, check_nonzero, check_weights, first_bad, mapped_by_vmap, values, values_of
 from ._checks import eager_under_compile as _eager_under_compile
@@ -241,7 +243,7 @@ def fundamental_with_covariance(
     sigma: float = 1.0,
     weights: Optional[Tensor] = None,
     refine: bool = False,
-    iterations: int = 20,
+    iterations: int = 100,
 ) -> Tuple[Tensor, Tensor]:
     r"""``(F, Λ_F)``: the 8-point F and its covariance under isotropic pixel noise (paper Eq. 10).
 
@@ -261,7 +263,9 @@ def fundamental_with_covariance(
 
     Args:
         points1, points2: ``(B, N, 2)`` pixels; sigma: noise std in pixels; weights: ``(B, N)``;
-        refine: Sampson refinement; iterations: its LM iterations.
+        refine: Sampson refinement; iterations: at most this many of its LM iterations (it stops
+            when the gradient vanishes to rounding; a RuntimeWarning says when it did not, since
+            the covariance assumes a minimum).
 
     Returns:
         ``F (B, 3, 3)`` and ``cov_F (B, 9, 9)`` over the row-major ``vec(F)``.
@@ -300,7 +304,7 @@ def fundamental_with_covariance(
         out = [_refined_with_jacobian(p1, p2, w, iterations) for p1, p2, w in zip(points1, points2, ws)]
         F = torch.stack([o[0] for o in out])
         J = torch.stack([o[1] for o in out])
-        return F, sigma**2 * J @ J.mT
+        return F, sigma**2 * _gram(J)
 
     def vec_F(x, w):  # x: (2, N, 2) = both images' points of one problem
         return _eight_point(x[0], x[1], w).flatten()
@@ -309,13 +313,19 @@ def fundamental_with_covariance(
     w_dims = None if weights is None else 0
     F = torch.func.vmap(vec_F, in_dims=(0, w_dims))(x, weights).reshape(B, 3, 3)
     J = torch.func.vmap(torch.func.jacrev(vec_F), in_dims=(0, w_dims))(x, weights).reshape(B, 9, 4 * N)
-    return F, sigma**2 * J @ J.mT
+    return F, sigma**2 * _gram(J)
 
 
 def _rank2(F: Tensor) -> Tensor:
     """The closest rank-2 matrix (..., 3, 3) to F: s_3 zeroed."""
     U, S, Vh = svd(F)
     return (U * torch.cat([S[..., :2], torch.zeros_like(S[..., 2:])], -1).unsqueeze(-2)) @ Vh
+
+
+def _gram(J: Tensor) -> Tensor:
+    """J Jᵀ, exactly symmetric (the product is only to rounding)."""
+    X = J @ J.mT
+    return 0.5 * (X + X.mT)
 
 
 def _refined_F(theta: Tensor, p1: Tensor, p2: Tensor, w: Optional[Tensor]) -> Tensor:
@@ -338,35 +348,68 @@ def _sampson(theta: Tensor, p1: Tensor, p2: Tensor, w: Optional[Tensor]) -> Tens
     return r if w is None else r * w
 
 
-def _refine_theta(p1: Tensor, p2: Tensor, w: Optional[Tensor], iterations: int) -> Tensor:
-    """θ minimising the squared Sampson distances, by LM from the 8-point estimate (|θ| = 1)."""
+def _caller_stacklevel() -> int:
+    """The ``stacklevel`` for a warning raised by this function's caller that points at the first
+    frame outside torch_svdjac and torch (the compile wrapper adds frames of its own)."""
+    level, frame = 2, sys._getframe(2)  # 1: the caller itself
+    while frame is not None and frame.f_globals.get("__name__", "").split(".")[0] in ("torch_svdjac", "torch"):
+        level, frame = level + 1, frame.f_back
+    return level
+
+
+def _refine_theta(p1: Tensor, p2: Tensor, w: Optional[Tensor], iterations: int) -> Tuple[Tensor, bool]:
+    """θ minimising the squared Sampson distances, by LM from the 8-point estimate (|θ| = 1), and
+    whether it converged: the gradient Jᵀr vanished to rounding (relative to |J| |r|), or no
+    step lowered the cost any more (a minimum to working precision).
+
+    The damping follows Nielsen (1999): it falls by up to 3× after a step that did what the
+    linear model predicted and doubles, then quadruples, ... after a refused one (dividing by 10
+    after each success and multiplying by 10 after each refusal had alternated between the two,
+    and 20 iterations had stopped some problems far from the minimum, with a covariance 400×
+    too small there). Its floor is relative to H's diagonal (H has two gauge directions)."""
     with torch.no_grad():
         F0 = fundamental_8point(p1[None], p2[None], None if w is None else w[None])[0]
         T1, T2 = _normalizing_transform(p1, w), _normalizing_transform(p2, w)
         theta = torch.linalg.solve(T2.mT, torch.linalg.solve(T1.mT, F0.mT).mT).flatten()  # T2⁻ᵀ F0 T1⁻¹
         theta = theta / theta.norm()
-        lam = 1e-3
         jac = torch.func.jacfwd(_sampson)
+        tol = 1e3 * torch.finfo(theta.dtype).eps
+        r = _sampson(theta, p1, p2, w)
+        J = jac(theta, p1, p2, w)
+        cost = float(r.pow(2).sum())
+        lam, nu = 1e-3, 2.0
         for _ in range(iterations):
-            r = _sampson(theta, p1, p2, w)
-            J = jac(theta, p1, p2, w)
             H, g = J.mT @ J, J.mT @ r
-            step = -torch.linalg.solve(H + lam * torch.diag(H.diagonal() + 1e-12), g)
+            if not float(g.abs().max()) > tol * float(J.norm()) * math.sqrt(cost):
+                return theta, True
+            D = H.diagonal() + 1e-12 * H.diagonal().max()
+            step = -torch.linalg.solve(H + lam * torch.diag(D), g)
             trial = theta + step
             trial = trial / trial.norm()
-            if float(_sampson(trial, p1, p2, w).pow(2).sum()) < float(r.pow(2).sum()):
-                theta, lam = trial, lam / 10
+            r_new = _sampson(trial, p1, p2, w)
+            cost_new = float(r_new.pow(2).sum())
+            predicted = float(-2 * g @ step - step @ H @ step)  # the decrease of |r + J step|²
+            rho = (cost - cost_new) / predicted if predicted > 0 else -1.0
+            if rho > 0:
+                theta, r, cost = trial, r_new, cost_new
+                J = jac(theta, p1, p2, w)
+                lam, nu = lam * max(1 / 3, 1 - (2 * rho - 1) ** 3), 2.0
             else:
-                lam *= 10
-            if float(step.abs().max()) < 1e-13:
-                break
-    return theta
+                lam, nu = lam * nu, nu * 2
+                if lam > 1e16:  # no step lowers the cost: a minimum to working precision
+                    return theta, True
+        H, g = J.mT @ J, J.mT @ r
+        return theta, not float(g.abs().max()) > tol * float(J.norm()) * math.sqrt(cost)
 
 
 def _refined_with_jacobian(p1: Tensor, p2: Tensor, w: Optional[Tensor], iterations: int) -> Tuple[Tensor, Tensor]:
     """Sampson-refined F (3, 3) and J = dvec(F)/d(p1, p2) (9, 4N) by the implicit-function theorem."""
     N = p1.shape[0]
-    theta = _refine_theta(p1, p2, w, iterations)
+    theta, converged = _refine_theta(p1, p2, w, iterations)
+    if not converged:
+        warnings.warn(f"fundamental_with_covariance(): the Sampson refinement did not converge in {iterations} "
+                      "iterations (the gradient has not vanished); its covariance assumes a minimum and may be far "
+                      "off: raise 'iterations'", RuntimeWarning, stacklevel=_caller_stacklevel())
 
     def cost(th, a, b):
         return 0.5 * _sampson(th, a, b, w).pow(2).sum()
@@ -512,7 +555,7 @@ def epipoles_with_covariance(F: Tensor, cov_F: Tensor) -> Epipoles:
             "use epipoles_on_sphere_with_covariance"
         )
     J = torch.func.vmap(torch.func.jacrev(pixels))(Fflat)
-    cov = J @ cov_F @ J.mT
+    cov = _sandwich(J, cov_F)
     return Epipoles(e[:, :2], cov[:, :2, :2], e[:, 2:], cov[:, 2:, 2:])
 
 
@@ -551,4 +594,4 @@ def epipoles_on_sphere_with_covariance(F: Tensor, cov_F: Tensor) -> SphereEpipol
     C = torch.func.vmap(torch.func.jacrev(unit))(Fflat)
     C = C @ cov_F @ C.mT
     b1, b2 = torch.func.vmap(_tangent_basis)(e[:, :3]), torch.func.vmap(_tangent_basis)(e[:, 3:])
-    return SphereEpipoles(e[:, :3], b1.mT @ C[:, :3, :3] @ b1, e[:, 3:], b2.mT @ C[:, 3:, 3:] @ b2, b1, b2)
+    return SphereEpipoles(e[:, :3], _sandwich(b1.mT, C[:, :3, :3]), e[:, 3:], _sandwich(b2.mT, C[:, 3:, 3:]), b1, b2)

@@ -14,6 +14,7 @@ import torch
 from torch import Tensor
 
 from ..linalg import svd
+from ..uncertainty import _sandwich
 from ._checks import check_finite as _check_finite
 from ._checks import check_float, check_invertible, check_weights, first_bad, values
 from ._checks import eager_under_compile as _eager_under_compile
@@ -80,7 +81,7 @@ def essential_from_fundamental_with_covariance(F: Tensor, cov_F: Tensor, K1: Ten
     Fflat = F.flatten(-2)
     E = torch.func.vmap(_essential)(Fflat, K1, K2)
     J = torch.func.vmap(torch.func.jacrev(_essential))(Fflat, K1, K2)
-    return E.reshape(-1, 3, 3), J @ cov_F @ J.mT
+    return E.reshape(-1, 3, 3), _sandwich(J, cov_F)
 
 
 def _check_K(K, name: str, like: Tensor, op: str) -> Tensor:
@@ -296,7 +297,7 @@ def motion_with_covariance(E: Tensor, cov_E: Tensor, points1: Tensor, points2: T
     rows = torch.arange(B)
     y = candidates[rows, idx]
     J = J[rows, idx] / c[..., None]  # (B, 12, 9)
-    C = J @ cov_E @ J.mT
+    C = _sandwich(J, cov_E)
     return RelativePose(y[:, :9].reshape(-1, 3, 3), y[:, 9:], C[:, :9, :9], C[:, 9:, 9:], C[:, :9, 9:])
 
 
@@ -359,7 +360,7 @@ def rotation_vector_covariance(R: Tensor, cov_R: Tensor) -> Tensor:
             f"got {tuple(R.shape)} and {tuple(cov_R.shape)}"
         )
     L = _rotation_vector_map(R)
-    return L @ cov_R @ L.mT
+    return _sandwich(L, cov_R)
 
 
 def _rotation_vector_map(R: Tensor) -> Tensor:
@@ -397,4 +398,4 @@ def pose_covariance(pose: RelativePose) -> Tensor:
     G = torch.zeros(B, 6, 12, dtype=R.dtype, device=R.device)
     G[:, :3, :9] = _rotation_vector_map(R)
     G[:, 3:, 9:] = torch.eye(3, dtype=R.dtype, device=R.device)
-    return G @ C @ G.mT
+    return _sandwich(G, C)
