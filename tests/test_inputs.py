@@ -124,7 +124,7 @@ def test_step_below_the_resolution_of_A():
     A[1] *= 1e10
     with pytest.raises(ValueError, match=r"argument 'step' \(1e-300\) is too small for A"):
         torch_svdjac.finite_difference_jacobian(A[0], step=1e-300)
-    with pytest.raises(ValueError, match=r"at batch index \(1\)"):
+    with pytest.raises(ValueError, match=r"at batch index \(1,\)"):
         torch_svdjac.finite_difference_jacobian(A, step=1e-7)
     # with two batch dims the index is a tuple, as in the other messages (it was the flat 2)
     B = torch.eye(3, dtype=torch.float64).expand(2, 2, 3, 3).clone()

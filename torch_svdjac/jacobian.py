@@ -193,7 +193,7 @@ def finite_difference_jacobian(A: Tensor, *, step: Optional[float] = None) -> SV
             lost = ~(step > 4 * torch.finfo(A.dtype).eps * amax)
             if bool(lost.any()):
                 first = tuple(int(i) for i in lost.nonzero()[0])
-                where = f" at batch index ({', '.join(map(str, first))})" if first else ""
+                where = f" at batch index {first}" if first else ""  # as svd()'s own message: (1,) or (1, 0)
                 raise ValueError(
                     f"finite_difference_jacobian(): argument 'step' ({step!r}) is too small for A (max |A| = "
                     f"{float(amax[first])!r}{where}): steps up to 4 eps max |A| are lost to rounding in A ± step"

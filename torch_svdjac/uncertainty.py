@@ -37,11 +37,11 @@ def _split_jacobian(jacobian: Tensor, n_in: int, batch_dims: int) -> Tensor:
     return jacobian.reshape(*batch, math.prod(rest[:split]), n_in)
 
 
-def _sandwich(J: Tensor, C: Tensor) -> Tensor:
-    """``J C Jᵀ`` (Eq. 10), made exactly symmetric: in floating point the product is symmetric
-    only to rounding (float32 pose covariances: up to 6e-4 of their largest entry), which checks
-    of symmetry downstream would refuse."""
-    X = J @ C @ J.mT
+def _sandwich(J: Tensor, C: Optional[Tensor] = None) -> Tensor:
+    """``J C Jᵀ`` (Eq. 10; ``J Jᵀ`` without C), made exactly symmetric: in floating point the
+    product is symmetric only to rounding (float32 pose covariances: up to 6e-4 of their largest
+    entry), which checks of symmetry downstream would refuse."""
+    X = (J if C is None else J @ C) @ J.mT
     return 0.5 * (X + X.mT)
 
 

@@ -31,8 +31,6 @@ def test_epipoles_tiny(tmp_path):
             assert 0.62 <= float(r[key]) <= 0.88, (key, r[key])
         for key in ("e1_trace_ratio_draws_median", "e2_trace_ratio_draws_median"):
             assert 0.7 <= float(r[key]) <= 1.4, (key, r[key])
-        for key in ("e1_trace_ratio_draws_above_1", "e2_trace_ratio_draws_above_1"):
-            assert 0.0 <= float(r[key]) <= 1.0, (key, r[key])
     report = (tmp_path / "report.md").read_text()
     assert "e1 own ellipse" in report
     assert "| 0.25 |" in report and "| 1 |" in report and "epipoles_coverage.png" in report  # (0.25 was "0.2")

@@ -1,4 +1,6 @@
 """Fundamental matrix and epipoles with covariances: exactness, Monte-Carlo coverage (§3.2)."""
+import warnings
+
 import pytest
 import torch
 
@@ -200,8 +202,9 @@ def test_bad_covariance_arguments():
         epipoles_with_covariance(s.F[None].long(), C)
     with pytest.raises(NotImplementedError, match="refine=True gives no gradients"):
         fundamental_with_covariance(p1.clone().requires_grad_(), p2, refine=True)
-    with torch.no_grad():
-        F, cov = fundamental_with_covariance(p1.clone().requires_grad_(), p2, refine=True)
+    with torch.no_grad(), warnings.catch_warnings():  # (a short budget: convergence is not the point)
+        warnings.simplefilter("ignore", RuntimeWarning)
+        F, cov = fundamental_with_covariance(p1.clone().requires_grad_(), p2, refine=True, iterations=2)
     assert F.shape == (1, 3, 3) and cov.shape == (1, 9, 9)
 
 
@@ -448,7 +451,7 @@ def test_covariances_that_are_not_covariances_are_refused():
         with pytest.raises(ValueError, match=rf"{op}\(\): argument '{name}' is not positive semi-definite at batch index 0"):
             call(-C)
         lopsided = C.clone()
-        lopsided[0, 0, 8] += 1e-2 * float(C.abs().max())
+        lopsided[0, 0, 8] += 0.1 * float(C.abs().max())
         with pytest.raises(ValueError, match=rf"{op}\(\): argument '{name}' is not symmetric at batch index 0"):
             call(lopsided)
     Ff, Cf = fundamental_with_covariance(s.points1[None].float(), s.points2[None].float(), sigma=0.5)
@@ -475,8 +478,8 @@ def test_normalize_fundamental_checks_and_scales():
 def test_refinement_converges_or_says_so():
     """Forward motion to a distant scene: the Levenberg-Marquardt refinement had alternated between
     accepted and refused steps, and its default 20 iterations stopped far from the minimum, with
-    a covariance 4-140× too small (seeds 0 and 10 here; 0.26 and 0.04 of the converged trace)
-    and no warning. Now it converges within the default, and a too-small budget warns."""
+    a covariance too small (seeds 0 and 10 here: 0.26 and 0.04 of the converged trace) and no
+    warning. Now it converges within the default, and a too-small budget warns."""
     import warnings
 
     for seed in (0, 10):

@@ -46,3 +46,21 @@ def test_covariances_are_exactly_symmetric(dtype):
             "covariance_of": covariance_of(lambda f: J @ f, F[0].flatten(), cov_F[0])[1]}
     for name, C in covs.items():
         assert torch.equal(C, C.mT), name
+
+
+def test_float32_and_cast_covariances_pass_the_checks_across_problems():
+    """The checks refuse only what is clearly not a covariance: over jittered copies of the
+    problem above, its own float32 covariances (whose null-space eigenvalues are rounding of up
+    to ~7e-4 of the largest: a -sqrt(eps) bound had refused 2 in 400), and the same computed in
+    float32 and cast to float64 (~1e-7: a -sqrt(eps) bound in float64 refused 18 of 50)."""
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(40):
+        a = p1 + 0.3 * torch.randn(p1.shape, generator=gen)
+        b = p2 + 0.3 * torch.randn(p2.shape, generator=gen)
+        F, cov_F = fundamental_with_covariance(a, b, sigma=0.2, weights=w)
+        E, cov_E = essential_from_fundamental_with_covariance(F, cov_F, K1, K2)
+        motion_with_covariance(E, cov_E, a, b, K1, K2, weights=w)
+        motion_with_covariance(E.double(), cov_E.double(), a.double(), b.double(), K1.double(), K2.double(), weights=w.double())
+        epipoles_with_covariance(F.double(), cov_F.double())
+    with pytest.raises(ValueError, match="is not positive semi-definite"):  # while a negated one is refused
+        motion_with_covariance(E, -cov_E, a, b, K1, K2, weights=w)

@@ -4,6 +4,8 @@ element, per-sample Jacobians by vmap(jacrev(.)), and the argument checks still 
 Before the checks looked beneath torch.func's wrappers (geometry/_checks.values), every
 function with a data-dependent check raised vmap's "data-dependent control flow" error.
 """
+import warnings
+
 import pytest
 import torch
 from torch.func import jacrev, vmap
@@ -192,8 +194,10 @@ def test_iterations_run_under_vmap_on_unmapped_inputs():
     F, _, _, _, _ = fundamentals()
     scales = torch.tensor([1.0, 2.0], dtype=torch.float64)
     a, b = p1[0], p2[0]
-    refined = vmap(lambda c: c * fundamental_with_covariance(a, b, sigma=0.5, refine=True)[0])(scales)
-    direct = fundamental_with_covariance(a, b, sigma=0.5, refine=True)[0]
+    with warnings.catch_warnings():  # a short budget on purpose: whether it converged is not the point here
+        warnings.simplefilter("ignore", RuntimeWarning)
+        refined = vmap(lambda c: c * fundamental_with_covariance(a, b, sigma=0.5, refine=True, iterations=2)[0])(scales)
+        direct = fundamental_with_covariance(a, b, sigma=0.5, refine=True, iterations=2)[0]
     torch.testing.assert_close(refined, scales[:, None, None, None] * direct, rtol=1e-12, atol=0)
     Fs = F[:1]  # (1, B, 3, 3): one problem of B = 2 displacements
     K = vmap(lambda c: c * self_calibrate(Fs, image_size=(640, 480), iterations=2))(scales)

@@ -102,6 +102,10 @@ def main(argv=None) -> int:
         noisy = [name for name in names if name in NEED_NOISE]
         if noisy:
             parser.error(f"argument --sigmas: 0 is no noise level for {' and '.join(noisy)}: the covariances compared are zero there")
+    missing = _missing_packages(names, not args.no_progress)
+    if missing:  # found at the end of a run (minutes in), with a traceback and no report
+        parser.error(f"{args.experiment} needs the package{'s' if len(missing) > 1 else ''} "
+                     f"{', '.join(missing)}, not installed: pip install -e '.[experiments]' (or pip install {' '.join(missing)})")
     try:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -111,12 +115,9 @@ def main(argv=None) -> int:
             pass
     except OSError as e:
         parser.error(f"argument --out: cannot write to {str(args.out)!r}: {e.strerror or e}")
-    missing = _missing_packages(names, not args.no_progress)
-    if missing:  # found at the end of a run (minutes in), with a traceback and no report
-        parser.error(f"{args.experiment} needs the package{'s' if len(missing) > 1 else ''} "
-                     f"{', '.join(missing)}, not installed: pip install -e '.[experiments]' (or pip install {' '.join(missing)})")
     # a run that stops part-way (a SettingsError) must not leave an earlier run's report beside new CSVs
-    (args.out / "report.md").unlink(missing_ok=True)
+    if (args.out / "report.md").is_file():
+        (args.out / "report.md").unlink()
     progress = _progress(not args.no_progress)
     start = time.perf_counter()
     sections, timings = [], []

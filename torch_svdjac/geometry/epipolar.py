@@ -141,8 +141,9 @@ def normalize_fundamental(F: Tensor) -> Tensor:
     check_float(F, "F", "normalize_fundamental")
     if F.dim() < 2:
         raise ValueError(f"normalize_fundamental(): argument 'F' must have shape (..., 3, 3), got {tuple(F.shape)}")
-    _check_finite(F, "F", "normalize_fundamental", F.dim() - 2)
-    check_nonzero(F, "F", "normalize_fundamental")
+    if not torch.compiler.is_compiling():  # (data-dependent: they would break a fullgraph compile)
+        _check_finite(F, "F", "normalize_fundamental", F.dim() - 2)
+        check_nonzero(F, "F", "normalize_fundamental")
     return _normalize(F)
 
 
@@ -304,7 +305,7 @@ def fundamental_with_covariance(
         out = [_refined_with_jacobian(p1, p2, w, iterations) for p1, p2, w in zip(points1, points2, ws)]
         F = torch.stack([o[0] for o in out])
         J = torch.stack([o[1] for o in out])
-        return F, sigma**2 * _gram(J)
+        return F, sigma**2 * _sandwich(J)
 
     def vec_F(x, w):  # x: (2, N, 2) = both images' points of one problem
         return _eight_point(x[0], x[1], w).flatten()
@@ -313,19 +314,13 @@ def fundamental_with_covariance(
     w_dims = None if weights is None else 0
     F = torch.func.vmap(vec_F, in_dims=(0, w_dims))(x, weights).reshape(B, 3, 3)
     J = torch.func.vmap(torch.func.jacrev(vec_F), in_dims=(0, w_dims))(x, weights).reshape(B, 9, 4 * N)
-    return F, sigma**2 * _gram(J)
+    return F, sigma**2 * _sandwich(J)
 
 
 def _rank2(F: Tensor) -> Tensor:
     """The closest rank-2 matrix (..., 3, 3) to F: s_3 zeroed."""
     U, S, Vh = svd(F)
     return (U * torch.cat([S[..., :2], torch.zeros_like(S[..., 2:])], -1).unsqueeze(-2)) @ Vh
-
-
-def _gram(J: Tensor) -> Tensor:
-    """J Jᵀ, exactly symmetric (the product is only to rounding)."""
-    X = J @ J.mT
-    return 0.5 * (X + X.mT)
 
 
 def _refined_F(theta: Tensor, p1: Tensor, p2: Tensor, w: Optional[Tensor]) -> Tensor:
@@ -362,25 +357,30 @@ def _refine_theta(p1: Tensor, p2: Tensor, w: Optional[Tensor], iterations: int) 
     whether it converged: the gradient Jᵀr vanished to rounding (relative to |J| |r|), or no
     step lowered the cost any more (a minimum to working precision).
 
+    It stops early where the gradient is at rounding level (1e3 eps · |J| |r|), or where no step
+    lowers the cost; when the budget runs out first, it counts as converged if the gradient is
+    below 10 √eps · |J| |r|, the level to which it is resolvable near a minimum (the cost only to
+    eps · cost): a stricter test there gave false warnings.
+
     The damping follows Nielsen (1999): it falls by up to 3× after a step that did what the
     linear model predicted and doubles, then quadruples, ... after a refused one (dividing by 10
     after each success and multiplying by 10 after each refusal had alternated between the two,
-    and 20 iterations had stopped some problems far from the minimum, with a covariance 400×
-    too small there). Its floor is relative to H's diagonal (H has two gauge directions)."""
+    and 20 iterations had stopped some problems far from the minimum, with covariances up to
+    400× too small there). Its floor is relative to H's diagonal (H has two gauge directions)."""
     with torch.no_grad():
         F0 = fundamental_8point(p1[None], p2[None], None if w is None else w[None])[0]
         T1, T2 = _normalizing_transform(p1, w), _normalizing_transform(p2, w)
         theta = torch.linalg.solve(T2.mT, torch.linalg.solve(T1.mT, F0.mT).mT).flatten()  # T2⁻ᵀ F0 T1⁻¹
         theta = theta / theta.norm()
         jac = torch.func.jacfwd(_sampson)
-        tol = 1e3 * torch.finfo(theta.dtype).eps
+        eps = torch.finfo(theta.dtype).eps
         r = _sampson(theta, p1, p2, w)
         J = jac(theta, p1, p2, w)
         cost = float(r.pow(2).sum())
         lam, nu = 1e-3, 2.0
         for _ in range(iterations):
             H, g = J.mT @ J, J.mT @ r
-            if not float(g.abs().max()) > tol * float(J.norm()) * math.sqrt(cost):
+            if _stationary(g, J, cost, 1e3 * eps):
                 return theta, True
             D = H.diagonal() + 1e-12 * H.diagonal().max()
             step = -torch.linalg.solve(H + lam * torch.diag(D), g)
@@ -398,8 +398,12 @@ def _refine_theta(p1: Tensor, p2: Tensor, w: Optional[Tensor], iterations: int) 
                 lam, nu = lam * nu, nu * 2
                 if lam > 1e16:  # no step lowers the cost: a minimum to working precision
                     return theta, True
-        H, g = J.mT @ J, J.mT @ r
-        return theta, not float(g.abs().max()) > tol * float(J.norm()) * math.sqrt(cost)
+        return theta, _stationary(J.mT @ r, J, cost, 10 * eps**0.5)
+
+
+def _stationary(g: Tensor, J: Tensor, cost: float, tol: float) -> bool:
+    """|Jᵀr| at most tol · |J| |r| (False for non-finite values)."""
+    return float(g.abs().max()) <= tol * float(J.norm()) * math.sqrt(cost)
 
 
 def _refined_with_jacobian(p1: Tensor, p2: Tensor, w: Optional[Tensor], iterations: int) -> Tuple[Tensor, Tensor]:
