@@ -323,9 +323,10 @@ def _mahalanobis(x: Tensor, mean: Tensor, cov: Tensor, rank: Optional[int], op: 
     if rank < D and float(evals[:-rank].abs().max()) > 64 * D * torch.finfo(torch.float64).eps * scale:
         # Truncated eigenvalues that are not rounding (a rank below cov's, float32's default):
         # first derivatives by Daleckii-Krein.
-        r2 = _TruncatedQuadratic.apply(cs, d, rank, evals, evecs).clamp_min(0.0)
+        r2 = _TruncatedQuadratic.apply(cs, d, rank, evals, evecs)
     else:
         r2 = _constant_rank_quadratic(cs, d, rank, evecs)
+    r2 = r2.clamp_min(0.0)
     # sqrt with derivative 0 at r = 0 (x = mean), as torch.linalg.vector_norm, instead of NaN
     positive = r2 > 0
     r = torch.where(positive, torch.where(positive, r2, 1.0).sqrt(), 0.0)
@@ -344,7 +345,7 @@ def _constant_rank_quadratic(cs: Tensor, d: Tensor, rank: int, evecs: Tensor) ->
     Q, R = torch.linalg.qr(cs @ Vr)
     c = d @ Q  # (*, r)
     y = torch.linalg.solve_triangular(R.mT, c.reshape(-1, rank), upper=False, left=False).reshape(c.shape)  # R⁻¹ c
-    return (y * (c @ (Q.mT @ Vr))).sum(-1).clamp_min(0.0)
+    return (y * (c @ (Q.mT @ Vr))).sum(-1)
 
 
 def _kept_reciprocals(evals: Tensor, rank: int) -> Tensor:

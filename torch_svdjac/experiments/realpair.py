@@ -42,7 +42,6 @@ MIDDLEBURY = {"f": 3979.911, "cx0": 1244.772, "cx1": 1369.115, "cy": 1019.507}
 SCALE = 4
 RATIO = 0.8  # Lowe's ratio test
 RANSAC = (1.0, 0.999, 10000)  # OpenCV FM_RANSAC: threshold (px), confidence, iterations
-REFINE_ITERATIONS = 100  # at most this many Levenberg–Marquardt steps of the Sampson refinement (it stops when converged)
 CHEIRALITY_POINTS = 100  # per bootstrap resample
 P_ELLIPSE = 0.75
 SIZE_BINS = (0.0, 3.0, 5.0, 10.0, math.inf)  # SIFT keypoint diameters (px)
@@ -159,7 +158,7 @@ def run(sigmas: Sequence[float], trials: int, seed: int, out: Path, progress) ->
     K1, K2 = intrinsics()
     res: Dict[str, Dict] = {}
     for key in progress(list(ESTIMATORS), desc="realpair: estimators"):
-        F, cov1 = fundamental_with_covariance(P1[None], P2[None], sigma=1.0, refine=key == "refined", iterations=REFINE_ITERATIONS)
+        F, cov1 = fundamental_with_covariance(P1[None], P2[None], sigma=1.0, refine=key == "refined")
         r = _sampson_distances(F[0], P1, P2)
         sigma = math.sqrt(float(r.pow(2).sum()) / (r.numel() - 7))  # σ̂² = Σr² / (N − 7): F has 7 dof
         res[key] = {"sigma": sigma, "residuals": r, **_analyse(F, sigma**2 * cov1, P1, P2, K1, K2)}

@@ -265,8 +265,8 @@ def fundamental_with_covariance(
     Args:
         points1, points2: ``(B, N, 2)`` pixels; sigma: noise std in pixels; weights: ``(B, N)``;
         refine: Sampson refinement; iterations: at most this many of its LM iterations (it stops
-            when the gradient vanishes to rounding; a RuntimeWarning says when it did not, since
-            the covariance assumes a minimum).
+            when the gradient vanishes to rounding or no step lowers the cost; a RuntimeWarning
+            says when the budget ran out first, since the covariance assumes a minimum).
 
     Returns:
         ``F (B, 3, 3)`` and ``cov_F (B, 9, 9)`` over the row-major ``vec(F)``.
@@ -354,13 +354,11 @@ def _caller_stacklevel() -> int:
 
 def _refine_theta(p1: Tensor, p2: Tensor, w: Optional[Tensor], iterations: int) -> Tuple[Tensor, bool]:
     """θ minimising the squared Sampson distances, by LM from the 8-point estimate (|θ| = 1), and
-    whether it converged: the gradient Jᵀr vanished to rounding (relative to |J| |r|), or no
-    step lowered the cost any more (a minimum to working precision).
-
-    It stops early where the gradient is at rounding level (1e3 eps · |J| |r|), or where no step
-    lowers the cost; when the budget runs out first, it counts as converged if the gradient is
-    below 10 √eps · |J| |r|, the level to which it is resolvable near a minimum (the cost only to
-    eps · cost): a stricter test there gave false warnings.
+    whether it converged. It stops early where the gradient Jᵀr is at rounding level
+    (1e3 eps · |J| |r|), or where no step lowers the cost (a minimum to working precision); when
+    the budget runs out first, it counts as converged if the gradient is below 10 √eps · |J| |r|,
+    the level to which it is resolvable near a minimum (the cost only to eps · cost): a stricter
+    test there gave false warnings.
 
     The damping follows Nielsen (1999): it falls by up to 3× after a step that did what the
     linear model predicted and doubles, then quadruples, ... after a refused one (dividing by 10
