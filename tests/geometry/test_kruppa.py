@@ -9,6 +9,17 @@ def scenes(seed, n=3, n_points=40):
     return [make_scene(n_points=n_points, generator=torch.Generator().manual_seed(100 * seed + i)) for i in range(n)]
 
 
+def noisy_problem(seed, sigma, gen, n=3, n_points=60):
+    """The 8-point Fs ``(n, 3, 3)`` and covariances ``(n, 9, 9)`` of ``scenes(seed, n)`` at noise sigma."""
+    Fs, covs = [], []
+    for s in scenes(seed, n, n_points=n_points):
+        F, C = fundamental_with_covariance(add_noise(s.points1, sigma, generator=gen)[None],
+                                           add_noise(s.points2, sigma, generator=gen)[None], sigma=sigma)
+        Fs.append(F[0])
+        covs.append(C[0])
+    return torch.stack(Fs), torch.stack(covs)
+
+
 def params(K):
     return torch.stack([K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2]], -1)
 
@@ -36,18 +47,9 @@ def test_noise_free_recovery_batched():
 
 def test_noisy_weighted_and_unweighted_in_one_call_each():
     sigma, trials = 1.0, 6
-    Fs, covs = [], []
     gen = torch.Generator().manual_seed(5)
-    for trial in range(trials):
-        F_t, C_t = [], []
-        for s in scenes(10 + trial, 3, n_points=60):
-            F, C = fundamental_with_covariance(add_noise(s.points1, sigma, generator=gen)[None],
-                                               add_noise(s.points2, sigma, generator=gen)[None], sigma=sigma)
-            F_t.append(F[0])
-            C_t.append(C[0])
-        Fs.append(torch.stack(F_t))
-        covs.append(torch.stack(C_t))
-    Fs, covs = torch.stack(Fs), torch.stack(covs)
+    problems = [noisy_problem(10 + trial, sigma, gen) for trial in range(trials)]
+    Fs, covs = torch.stack([p[0] for p in problems]), torch.stack([p[1] for p in problems])
     truth = params(make_scene().K1)
     err_w = ((params(self_calibrate(Fs, covs, image_size=(640, 480))) - truth).abs() / truth)
     err_u = ((params(self_calibrate(Fs, image_size=(640, 480))) - truth).abs() / truth)
@@ -62,14 +64,8 @@ def test_weights_follow_the_covariances():
     covariance, the weighted estimate is the one from the other two alone (two Fs determine K:
     their residuals vanish there), while the unweighted estimate from all three differs.
     (The tests above would pass with cov_Fs ignored.)"""
-    gen = torch.Generator().manual_seed(5)
-    F_t, C_t = [], []
-    for s in scenes(10, 3, n_points=60):
-        F, C = fundamental_with_covariance(add_noise(s.points1, 1.0, generator=gen)[None],
-                                           add_noise(s.points2, 1.0, generator=gen)[None], sigma=1.0)
-        F_t.append(F[0])
-        C_t.append(C[0])
-    Fs, covs = torch.stack(F_t)[None], torch.stack(C_t)[None]
+    Fs, covs = noisy_problem(10, 1.0, torch.Generator().manual_seed(5))
+    Fs, covs = Fs[None], covs[None]
     down = covs.clone()
     down[:, 2] *= 1e8
     weighted = params(self_calibrate(Fs, down, image_size=(640, 480), iterations=100))
@@ -278,14 +274,8 @@ def test_self_calibrate_is_invariant_to_the_scales_of_fs_and_covariances():
     problem's covariances share a factor. Raw |F| had under/overflowed (ValueError, or the start
     returned silently in float32), and an absolute damping floor had stopped the iteration at
     its start for covariances ~1e50 (float32: 1e25)."""
-    gen = torch.Generator().manual_seed(7)
-    Fs, covs = [], []
-    for s in scenes(3, 3, n_points=60):
-        F, C = fundamental_with_covariance(add_noise(s.points1, 1.0, generator=gen)[None],
-                                           add_noise(s.points2, 1.0, generator=gen)[None], sigma=1.0)
-        Fs.append(F[0])
-        covs.append(C[0])
-    Fs, covs = torch.stack(Fs)[None], torch.stack(covs)[None]
+    Fs, covs = noisy_problem(3, 1.0, torch.Generator().manual_seed(7))
+    Fs, covs = Fs[None], covs[None]
     # (f_scales: of the Fs alone; fc_scales: of the Fs and, by f², their covariances; c_scales: of these)
     for dtype, rtol, f_scales, fc_scales, c_scales in (
             (torch.float64, 1e-8, (1e-200, 1e160), (1e-100, 1e100), (1e-40, 1e50)),
