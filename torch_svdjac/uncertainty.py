@@ -45,6 +45,15 @@ def _sandwich(J: Tensor, C: Optional[Tensor] = None) -> Tensor:
     return 0.5 * (X + X.mT)
 
 
+# What "clearly not a covariance" means, for every function of the package that takes one:
+# asymmetric by more than _COVARIANCE_TOL of its largest entry, or with an eigenvalue below
+# -_COVARIANCE_TOL * λ_max (a negated or mistyped covariance gives -λ_max). Rounding stays far
+# below that but not below 1e-4: a float32 J Λ Jᵀ of ill-conditioned pose Jacobians reaches
+# 6e-4 of its largest entry in asymmetry and 1.4e-4 of λ_max in its null-space eigenvalues, also
+# once cast to float64 (whose dtype cannot tell). Below the threshold a covariance is symmetrised.
+_COVARIANCE_TOL = 1e-2
+
+
 def _check_int(value, name: str, op: str, low: int, high: Optional[int] = None) -> int:
     """An integer argument in [low, high]: TypeError for a non-integer type (bool included),
     ValueError outside the range."""
@@ -80,10 +89,9 @@ def _check_points(x, x_name: str, mean, cov, op: str, batched: bool = False) -> 
         if not bool(torch.isfinite(t).all()):
             raise ValueError(f"{op}(): argument '{name}' has non-finite values")
     # eigh would read one triangle only: an asymmetric cov gave the distances of another matrix.
-    # Rounding-level asymmetry (J C Jᵀ in float32, also cast to float64: ~1e-7) is symmetrised
-    # in _mahalanobis; clearly asymmetric input is refused.
+    # Rounding-level asymmetry is symmetrised in _mahalanobis; clearly asymmetric input is refused.
     asymmetry, size = float((cov - cov.mT).detach().abs().max()), float(cov.detach().abs().max())
-    if asymmetry > 1e-4 * size:
+    if asymmetry > _COVARIANCE_TOL * size:
         raise ValueError(f"{op}(): argument 'cov' is not symmetric (|cov - covᵀ| up to {asymmetry:.3g}, |cov| up to {size:.3g})")
 
 
@@ -267,7 +275,7 @@ def mahalanobis(x: Tensor, mean: Tensor, cov: Tensor, *, rank: Optional[int] = N
     Raises:
         TypeError: a non-tensor or non-floating-point argument.
         ValueError: mismatched shapes, non-finite values, a zero, asymmetric (beyond
-            1e-4 · max |cov|; below, it is symmetrised) or indefinite ``cov`` (an eigenvalue below -1e-4 λ_max), an
+            1e-2 · max |cov|; below, it is symmetrised) or indefinite ``cov`` (an eigenvalue below -1e-2 λ_max), an
             empty one (D = 0), or a ``rank`` outside [1, D], above the number of positive
             eigenvalues, or splitting equal eigenvalues (``rank=2`` for σ²I: no unique ellipse).
 
@@ -296,8 +304,8 @@ def _mahalanobis(x: Tensor, mean: Tensor, cov: Tensor, rank: Optional[int], op: 
     evals, evecs = torch.linalg.eigh(cs.detach())  # ascending; the checks, the rank and its basis
     scale = float(evals.abs().max())
     # Rounding leaves negative eigenvalues in singular covariances (cov_R: 10-40 eps λ_max; a
-    # float32 covariance cast to float64: ~1e-7 λ_max); only clearly indefinite ones are refused.
-    if float(evals[0]) < -1e-4 * scale:
+    # float32 one: up to 1.4e-4 λ_max); only clearly indefinite ones are refused.
+    if float(evals[0]) < -_COVARIANCE_TOL * scale:
         raise ValueError(
             f"{op}(): argument 'cov' is not positive semi-definite (eigenvalues from {float(evals[0]) * u:.3g} to "
             f"{float(evals[-1]) * u:.3g})"

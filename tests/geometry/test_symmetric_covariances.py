@@ -64,3 +64,44 @@ def test_float32_and_cast_covariances_pass_the_checks_across_problems():
         epipoles_with_covariance(F.double(), cov_F.double())
     with pytest.raises(ValueError, match="is not positive semi-definite"):  # while a negated one is refused
         motion_with_covariance(E, -cov_E, a, b, K1, K2, weights=w)
+
+
+def test_uncertainty_and_geometry_draw_one_line_between_rounding_and_bad_covariances():
+    """mahalanobis and coverage refused at 1e-4 what the geometry accepts up to 1e-2 (asymmetry
+    of the largest entry, negative eigenvalues of λ_max): the pipeline's float32 cov_E, whose
+    null-space eigenvalues reach several 1e-4 of λ_max, could not be tested by mahalanobis. Now
+    both sides accept the same and refuse the same."""
+    from torch_svdjac.uncertainty import coverage, mahalanobis
+
+    gen = torch.Generator().manual_seed(0)
+    worst = 0.0
+    for _ in range(40):
+        a = p1 + 0.3 * torch.randn(p1.shape, generator=gen)
+        b = p2 + 0.3 * torch.randn(p2.shape, generator=gen)
+        F, cov_F = fundamental_with_covariance(a, b, sigma=0.2, weights=w)
+        E, cov_E = essential_from_fundamental_with_covariance(F, cov_F, K1, K2)
+        evals = torch.linalg.eigvalsh(cov_E[0].double())
+        worst = max(worst, float(-evals[0] / evals[-1]))
+        e = E[0].flatten()
+        assert bool(torch.isfinite(mahalanobis(e[None] + 1e-3, e, cov_E[0], rank=5)).all())
+    assert worst > 1e-4  # the old bound would have refused at least one of them
+
+    C = cov_E[0].double()
+    lam = float(torch.linalg.eigvalsh(C)[-1])
+    size = float(C.abs().max())
+    anti = torch.zeros(9, 9, dtype=torch.float64)
+    anti[0, 1], anti[1, 0] = 1.0, -1.0
+    v = torch.linalg.eigh(C)[1][:, 0:1]  # a null-space direction (E's gauge)
+    x, m = E[0].double().flatten()[None], E[0].double().flatten()
+    for scale, accepted in ((3e-3, True), (3e-2, False)):
+        for bad, message in ((C + 0.5 * scale * size * anti, "is not symmetric"),
+                             (C - scale * lam * (v @ v.T), "is not positive semi-definite")):
+            calls = (lambda: mahalanobis(x, m, bad, rank=5), lambda: coverage(x, m, bad, rank=5),
+                     lambda: motion_with_covariance(E.double(), bad[None], a.double(), b.double(), K1.double(),
+                                                   K2.double(), weights=w.double()))
+            for call in calls:
+                if accepted:
+                    call()
+                else:
+                    with pytest.raises(ValueError, match=message):
+                        call()

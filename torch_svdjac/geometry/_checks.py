@@ -19,6 +19,8 @@ from torch._C._functorch import (
     maybe_get_level,
 )
 
+from ..uncertainty import _COVARIANCE_TOL
+
 
 def values(x: Tensor) -> Tensor:
     """x's values, detached, as a plain tensor: beneath torch.func's wrappers (vmap, grad,
@@ -111,23 +113,20 @@ def check_weights(weights, points: Tensor, op: str) -> None:
 
 
 def check_covariance(cov: Tensor, name: str, op: str) -> None:
-    """ValueError where a covariance ``(*batch, D, D)`` is clearly not one: asymmetric by more
-    than 1e-2 of its largest entry, or with an eigenvalue below −1e-2 · λ_max (a negated or
-    mistyped covariance gives −λ_max). Rounding stays far below that but not below 1e-4: a float32
-    J Λ Jᵀ of ill-conditioned pose Jacobians reaches 6e-4 of its largest entry in asymmetry and
-    1.4e-4 of λ_max in its null-space eigenvalues, also once cast to float64 (whose dtype cannot
-    tell). Called after the finiteness check."""
+    """ValueError where a covariance ``(*batch, D, D)`` is clearly not one, by the package's one
+    rule (``uncertainty._COVARIANCE_TOL``, where its reasons are written):
+    asymmetric by more than 1e-2 of its largest entry, or with an eigenvalue below −1e-2 · λ_max.
+    Called after the finiteness check."""
     if cov.numel() == 0:
         return
     C = values(cov)
     size = C.abs().amax((-2, -1))
-    tol = 1e-2
-    asymmetric = (C - C.mT).abs().amax((-2, -1)) > tol * size
+    asymmetric = (C - C.mT).abs().amax((-2, -1)) > _COVARIANCE_TOL * size
     if bool(asymmetric.any()):
         raise ValueError(f"{op}(): argument '{name}' is not symmetric{_where(asymmetric)} "
                          "(beyond rounding; if it is a covariance, symmetrise it: 0.5 * (C + C.mT))")
     evals = torch.linalg.eigvalsh(0.5 * (C + C.mT))
-    indefinite = evals[..., 0] < -tol * evals[..., -1].clamp_min(0)
+    indefinite = evals[..., 0] < -_COVARIANCE_TOL * evals[..., -1].clamp_min(0)
     if bool(indefinite.any()):
         raise ValueError(f"{op}(): argument '{name}' is not positive semi-definite{_where(indefinite)} "
                          "(a covariance has no negative eigenvalues)")
