@@ -8,6 +8,7 @@ from torch_svdjac.geometry import (
     FundamentalCovarianceHead,
     RelativePoseCovarianceHead,
     add_noise,
+    fundamental_with_covariance,
     make_scene,
 )
 
@@ -146,7 +147,8 @@ def test_head_constructors_check_their_arguments():
 def test_tiny_weights_and_intrinsics_requiring_grad():
     """All weights ~1e-22 in float32 (sigmoid(-50)) gave a NaN gradient in the weights through
     the Hartley normalisation's w²/Σw², whose Σw² underflowed in backward (F itself was fine);
-    a head built from K that requires grad kept a graph in its buffers, which deepcopy refused."""
+    a head built from K that requires grad kept a graph in its buffers, which deepcopy refused,
+    and then detached it silently (a learned K got no gradients): it is refused now."""
     import copy
 
     from torch_svdjac.geometry import fundamental_8point, make_scene
@@ -158,10 +160,58 @@ def test_tiny_weights_and_intrinsics_requiring_grad():
     (g,) = torch.autograd.grad((F * torch.arange(9.0).reshape(3, 3)).sum(), w)
     assert bool(torch.isfinite(g).all())
     K = s.K1.clone().requires_grad_()
-    head = RelativePoseCovarianceHead(K, K, 0.5)
-    assert not head.K1.requires_grad and head.K1.grad_fn is None
+    with pytest.raises(TypeError, match="argument 'K1' requires grad, but the head keeps its intrinsics fixed"):
+        RelativePoseCovarianceHead(K, s.K2, 0.5)
+    with pytest.raises(TypeError, match="argument 'K2' requires grad"):
+        RelativePoseCovarianceHead(s.K1, torch.nn.Parameter(s.K2.clone()), 0.5)
+    head = RelativePoseCovarianceHead(K.detach(), K.detach(), 0.5)
     copy.deepcopy(head)
     assert "sigma=0.5" in repr(head) and "sigma=0.25" in repr(EpipoleCovarianceHead(0.25))
     # a float32 head fed float64 points: the message named an internal function
     with pytest.raises(TypeError, match="RelativePoseCovarianceHead\\(\\): argument 'points1' has dtype torch.float64 but the head's K1"):
         head(s.points1[None].double(), s.points2[None].double())
+
+
+def test_sigma_assignment_reaches_every_head_and_is_checked(data):
+    """head.sigma = x changed FundamentalCovarianceHead's covariance but was ignored by the
+    epipole and pose heads (their sigma lives in the inner head), and a bad value was only found
+    at forward."""
+    s, noisy1, w = data
+    p1, p2 = noisy1[None], s.points2[None]
+    covariance = {FundamentalCovarianceHead: lambda out: out[1], EpipoleCovarianceHead: lambda out: out.cov_e1,
+                  RelativePoseCovarianceHead: lambda out: out.cov_t}
+    for head in (FundamentalCovarianceHead(0.5), EpipoleCovarianceHead(0.5), RelativePoseCovarianceHead(s.K1, s.K2, 0.5)):
+        before = covariance[type(head)](head(p1, p2, w))
+        head.sigma = 1.5
+        assert head.sigma == 1.5 and "sigma=1.5" in repr(head)
+        torch.testing.assert_close(covariance[type(head)](head(p1, p2, w)), 9 * before, rtol=1e-12, atol=0)
+        with pytest.raises(ValueError, match=rf"{type(head).__name__}\(\): argument 'sigma' must be finite and >= 0, got -1.0"):
+            head.sigma = -1.0
+        with pytest.raises(TypeError, match="argument 'sigma' must be a number"):
+            head.sigma = torch.tensor(0.5, requires_grad=True)
+        assert head.sigma == 1.5
+
+
+def test_pose_head_names_itself_for_a_batch_of_intrinsics(data):
+    """A head with (B, 3, 3) intrinsics called with another batch size: the message named
+    essential_from_fundamental_with_covariance() and an argument the user never passed."""
+    s, noisy1, w = data
+    head = RelativePoseCovarianceHead(s.K1.expand(3, 3, 3), s.K2, 0.5)
+    with pytest.raises(ValueError, match=r"RelativePoseCovarianceHead\(\): argument 'points1' has batch size 1, but the head's K1"):
+        head(noisy1[None], s.points2[None])
+    pose = head(noisy1[None].expand(3, -1, -1), s.points2[None].expand(3, -1, -1))
+    torch.testing.assert_close(pose.cov_t[1], RelativePoseCovarianceHead(s.K1, s.K2, 0.5)(noisy1[None], s.points2[None]).cov_t[0])
+
+
+def test_huge_sigma_is_refused_not_overflowed(data):
+    """sigma ~1e200 raised a raw OverflowError (Python's sigma**2), and a float32 sigma = 1e30
+    gave an infinite covariance silently."""
+    s, noisy1, w = data
+    for sigma, dtype in ((1e200, torch.float64), (torch.tensor(1e200, dtype=torch.float64), torch.float64), (1e30, torch.float32)):
+        for refine in (False, True):
+            with pytest.raises(ValueError, match=r"fundamental_with_covariance\(\): argument 'sigma' \(1e\+(200|30)\) is too large"):
+                fundamental_with_covariance(noisy1[None].to(dtype), s.points2[None].to(dtype), sigma=sigma, refine=refine)
+    with pytest.raises(ValueError, match="argument 'sigma' .* is too large"):
+        FundamentalCovarianceHead(1e200)(noisy1[None], s.points2[None])
+    _, cov = fundamental_with_covariance(noisy1[None], s.points2[None], sigma=1e150)  # large but representable
+    assert bool(torch.isfinite(cov).all())

@@ -421,3 +421,28 @@ def test_zero_weights_do_not_vote_in_cheirality():
         motion_with_covariance(E, cov_E, p1, p2, s.K1, s.K2, weights=w[:, :5])
     with pytest.raises(TypeError, match="argument 'weights' must be a tensor of dtype torch.float64"):
         relative_pose(E, p1, p2, s.K1, s.K2, weights=w.float())
+
+
+def test_essential_without_a_null_direction_and_non_tensors_are_refused():
+    """E = I (s_2 = s_3: no null direction, so no translation) gave t = [0, 0, -1] with a small
+    cov_t, as if it were known; E with s_3 just below s_2 keeps its honest, huge cov_t. A list E
+    was refused for its 'shape ()', and rotation_vector of a list raised AttributeError."""
+    s = scene(0)
+    p = s.points1[None]
+    C = torch.zeros(1, 9, 9, dtype=torch.float64)
+    for E in (torch.eye(3, dtype=torch.float64)[None], torch.diag(torch.tensor([2.0, 1.0, 1.0], dtype=torch.float64))[None]):
+        with pytest.raises(ValueError, match="argument 'E' has equal second and third singular values at batch index 0"):
+            motion_with_covariance(E, C + torch.eye(9, dtype=torch.float64), p, s.points2[None], s.K1, s.K2)
+        with pytest.raises(ValueError, match="argument 'E' has equal second and third singular values"):
+            relative_pose(E, p, s.points2[None], s.K1, s.K2)
+    near = torch.diag(torch.tensor([1.0, 1.0, 1.0 - 1e-9], dtype=torch.float64))[None]
+    pose = motion_with_covariance(near, torch.eye(9, dtype=torch.float64)[None], p, s.points2[None], s.K1, s.K2)
+    assert float(pose.cov_t.diagonal(dim1=-2, dim2=-1).max()) > 1e12  # t is all but unknown, and says so
+    with pytest.raises(TypeError, match=r"motion_with_covariance\(\): argument 'E' must be a float32 or float64 tensor, got list"):
+        motion_with_covariance(near.tolist(), C, p, p, s.K1, s.K2)
+    with pytest.raises(TypeError, match=r"essential_from_fundamental_with_covariance\(\): argument 'cov_F' must be a float32 or float64 tensor, got list"):
+        essential_from_fundamental_with_covariance(near, C.tolist(), s.K1, s.K2)
+    with pytest.raises(TypeError, match=r"rotation_vector\(\): argument 'R' must be a float32 or float64 tensor, got list"):
+        rotation_vector(torch.eye(3).tolist(), torch.eye(3))
+    with pytest.raises(TypeError, match=r"rotation_vector_covariance\(\): argument 'cov_R' must be a float32 or float64 tensor, got list"):
+        rotation_vector_covariance(torch.eye(3)[None], torch.eye(9)[None].tolist())

@@ -305,7 +305,7 @@ def fundamental_with_covariance(
         out = [_refined_with_jacobian(p1, p2, w, iterations) for p1, p2, w in zip(points1, points2, ws)]
         F = torch.stack([o[0] for o in out])
         J = torch.stack([o[1] for o in out])
-        return F, sigma**2 * _sandwich(J)
+        return F, _scaled_covariance(sigma, J, op)
 
     def vec_F(x, w):  # x: (2, N, 2) = both images' points of one problem
         return _eight_point(x[0], x[1], w).flatten()
@@ -314,7 +314,21 @@ def fundamental_with_covariance(
     w_dims = None if weights is None else 0
     F = torch.func.vmap(vec_F, in_dims=(0, w_dims))(x, weights).reshape(B, 3, 3)
     J = torch.func.vmap(torch.func.jacrev(vec_F), in_dims=(0, w_dims))(x, weights).reshape(B, 9, 4 * N)
-    return F, sigma**2 * _sandwich(J)
+    return F, _scaled_covariance(sigma, J, op)
+
+
+def _scaled_covariance(sigma, J: Tensor, op: str) -> Tensor:
+    """``σ² J Jᵀ`` (B, 9, 9), as ``(σJ)(σJ)ᵀ``; a ValueError naming ``sigma`` where that
+    overflows the dtype (``sigma**2`` of a float raised OverflowError from 1.3e154, and float32
+    turned σ = 1e20 into an infinite covariance silently)."""
+    cov = _sandwich(sigma * J)
+    overflow = ~torch.isfinite(values(cov)).flatten(-2).all(-1)
+    if bool(overflow.any()):
+        given = float(values(sigma).max()) if isinstance(sigma, Tensor) else sigma
+        hint = "float64 or a smaller sigma" if J.dtype != torch.float64 else "a smaller sigma, or pixels in other units"
+        raise ValueError(f"{op}(): argument 'sigma' ({given:g}) is too large: the covariance overflows {J.dtype} "
+                         f"at batch index {first_bad(overflow)} (use {hint})")
+    return cov
 
 
 def _rank2(F: Tensor) -> Tensor:
@@ -482,11 +496,12 @@ def _check_sigma(sigma, op: str, name: str = "sigma"):
 
 
 def _check_F(F: Tensor, cov_F: Tensor, op: str, names=("F", "cov_F")) -> None:
-    if not isinstance(F, Tensor) or F.dim() != 3 or F.shape[-2:] != (3, 3):
-        raise ValueError(f"{op}(): argument '{names[0]}' must have shape (B, 3, 3), got {tuple(getattr(F, 'shape', ()))}")
-    if not isinstance(cov_F, Tensor) or cov_F.shape != (F.shape[0], 9, 9):
-        raise ValueError(f"{op}(): argument '{names[1]}' must have shape (B, 9, 9), got {tuple(getattr(cov_F, 'shape', ()))}")
-    check_float(F, names[0], op)
+    check_float(F, names[0], op)  # the types first: a list had been refused for its "shape ()"
+    check_float(cov_F, names[1], op)
+    if F.dim() != 3 or F.shape[-2:] != (3, 3):
+        raise ValueError(f"{op}(): argument '{names[0]}' must have shape (B, 3, 3), got {tuple(F.shape)}")
+    if cov_F.shape != (F.shape[0], 9, 9):
+        raise ValueError(f"{op}(): argument '{names[1]}' must have shape (B, 9, 9), got {tuple(cov_F.shape)}")
     if cov_F.dtype != F.dtype:
         raise TypeError(f"{op}(): argument '{names[1]}' must have the dtype of '{names[0]}' ({F.dtype}), got {cov_F.dtype}")
     _check_finite(F, names[0], op)

@@ -52,7 +52,16 @@ class FundamentalCovarianceHead(nn.Module):
 
     def __init__(self, sigma: float = 1.0):
         super().__init__()
-        self.sigma = _fixed_sigma(sigma, type(self).__name__)
+        self.sigma = sigma
+
+    @property
+    def sigma(self) -> float:
+        """The noise level; assigning a new one checks it (a negative one was found at forward)."""
+        return self._sigma
+
+    @sigma.setter
+    def sigma(self, value) -> None:
+        self._sigma = _fixed_sigma(value, type(self).__name__)
 
     def forward(self, points1: Tensor, points2: Tensor, weights: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
         return fundamental_with_covariance(points1, points2, sigma=self.sigma, weights=weights)
@@ -61,7 +70,20 @@ class FundamentalCovarianceHead(nn.Module):
         return f"sigma={self.sigma}"
 
 
-class EpipoleCovarianceHead(nn.Module):
+class _ThroughFundamental(nn.Module):
+    """A head built on a :class:`FundamentalCovarianceHead` ``self.fundamental``, whose
+    ``sigma`` it reads and sets (an assignment to the outer head had been ignored)."""
+
+    @property
+    def sigma(self) -> float:
+        return self.fundamental.sigma
+
+    @sigma.setter
+    def sigma(self, value) -> None:
+        self.fundamental.sigma = _fixed_sigma(value, type(self).__name__)
+
+
+class EpipoleCovarianceHead(_ThroughFundamental):
     """``(points1, points2, weights | None) ->`` :class:`Epipoles` in pixels with covariances.
 
     Example:
@@ -79,16 +101,22 @@ class EpipoleCovarianceHead(nn.Module):
         return epipoles_with_covariance(*self.fundamental(points1, points2, weights))
 
 
-class RelativePoseCovarianceHead(nn.Module):
+class RelativePoseCovarianceHead(_ThroughFundamental):
     """``(points1, points2, weights | None) ->`` :class:`RelativePose`
-    ``(R, t, cov_R, cov_t, cov_Rt)`` for cameras with intrinsics ``K1``, ``K2`` ``(3, 3)`` (registered as buffers); the module
-    docstring has an example."""
+    ``(R, t, cov_R, cov_t, cov_Rt)`` for cameras with intrinsics ``K1``, ``K2`` ``(3, 3)`` or
+    ``(B, 3, 3)``, fixed: registered as buffers (a K that requires grad is refused; for learned
+    intrinsics call :func:`essential_from_fundamental_with_covariance` and
+    :func:`motion_with_covariance`, which differentiate in K). The module docstring has an example."""
 
     def __init__(self, K1: Tensor, K2: Tensor, sigma: float = 1.0):
         super().__init__()
         op = type(self).__name__
         for name, K in (("K1", K1), ("K2", K2)):
             check_intrinsics(K, name, op)
+            if K.requires_grad:  # detaching it silently would leave a learned K without gradients
+                raise TypeError(f"{op}(): argument '{name}' requires grad, but the head keeps its intrinsics fixed; "
+                                "for learned intrinsics call essential_from_fundamental_with_covariance and "
+                                "motion_with_covariance")
         self.fundamental = FundamentalCovarianceHead(_fixed_sigma(sigma, op))
         self.register_buffer("K1", K1.detach().clone())  # a buffer: no graph (deepcopy refused one)
         self.register_buffer("K2", K2.detach().clone())
@@ -99,6 +127,10 @@ class RelativePoseCovarianceHead(nn.Module):
                 f"{type(self).__name__}(): argument 'points1' has dtype {points1.dtype} but the head's K1 and K2 "
                 f"buffers are {self.K1.dtype}: convert one (e.g. head.to({points1.dtype}))"
             )
+        batch = [K.shape[0] for K in (self.K1, self.K2) if K.dim() == 3]
+        if isinstance(points1, Tensor) and points1.dim() == 3 and any(b != points1.shape[0] for b in batch):
+            raise ValueError(f"{type(self).__name__}(): argument 'points1' has batch size {points1.shape[0]}, but the "
+                             f"head's K1 and K2 have shapes {tuple(self.K1.shape)} and {tuple(self.K2.shape)}")
         F, cov_F = self.fundamental(points1, points2, weights)
         E, cov_E = essential_from_fundamental_with_covariance(F, cov_F, self.K1, self.K2)
         return motion_with_covariance(E, cov_E, points1, points2, self.K1, self.K2, weights=weights)

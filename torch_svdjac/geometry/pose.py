@@ -249,6 +249,14 @@ def _check_pose_inputs(E, points1, points2, op, weights=None):
             f"{op}(): argument 'E' has rank below 2 at batch index {first_bad(low)} (singular values "
             f"{[round(float(x), 6) for x in S[tuple(low.nonzero()[0])]]}): no relative pose"
         )
+    # and its null direction: s_3 apart from s_2 (E = I gave an arbitrary t with a small cov_t)
+    tied = ~(S[..., 1] - S[..., 2] > 16 * torch.finfo(E.dtype).eps * S[..., 0])
+    if bool(tied.any()):
+        raise ValueError(
+            f"{op}(): argument 'E' has equal second and third singular values at batch index {first_bad(tied)} "
+            f"(singular values {[float(x) for x in S[tuple(tied.nonzero()[0])]]}): its null direction, the "
+            "translation, is not defined; an essential matrix has rank 2"
+        )
 
 
 @_eager_under_compile
@@ -319,6 +327,8 @@ def rotation_vector(R: Tensor, R_ref: Tensor) -> Tensor:
         >>> rotation_vector(torch.linalg.matrix_exp(skew(w)), torch.eye(3, dtype=torch.float64))
         tensor([ 0.1000, -0.2000,  0.3000], dtype=torch.float64)
     """
+    for name, t in (("R", R), ("R_ref", R_ref)):
+        check_float(t, name, "rotation_vector")
     if R.shape[-2:] != (3, 3) or R_ref.shape[-2:] != (3, 3):
         raise ValueError(
             f"rotation_vector(): arguments 'R' and 'R_ref' must have shapes (*, 3, 3), got {tuple(R.shape)} and {tuple(R_ref.shape)}"
@@ -354,6 +364,8 @@ def rotation_vector_covariance(R: Tensor, cov_R: Tensor) -> Tensor:
         >>> rotation_vector_covariance(R, torch.eye(9, dtype=torch.float64)[None]).diagonal(dim1=-2, dim2=-1)
         tensor([[0.5000, 0.5000, 0.5000]], dtype=torch.float64)
     """
+    for name, t in (("R", R), ("cov_R", cov_R)):
+        check_float(t, name, "rotation_vector_covariance")
     if R.dim() != 3 or R.shape[-2:] != (3, 3) or cov_R.shape != (R.shape[0], 9, 9):
         raise ValueError(
             f"rotation_vector_covariance(): arguments 'R' and 'cov_R' must have shapes (B, 3, 3) and (B, 9, 9), "
