@@ -48,8 +48,36 @@ def test_motion_tiny(tmp_path):
         for key in ("R_trace_ratio", "t_trace_ratio"):
             assert 0.6 <= float(r[key]) <= 1.5, (key, r[key])
         assert 0.0 < float(r["R_rms_deg"]) < 5.0 and 0.0 < float(r["t_rms_deg"]) < 5.0
-        assert 0 <= int(r["wrong_branch"]) <= 3  # of 150: cheirality rarely fails at 1 px
-    assert "Rigid-motion uncertainty" in (tmp_path / "report.md").read_text()
+        assert 0 <= int(r["R_left_out"]) <= 3 and 0 <= int(r["t_left_out"]) <= 3  # of 150: gross errors are rare at 1 px
+    report = (tmp_path / "report.md").read_text()
+    assert "Rigid-motion uncertainty" in report and "centred at the Monte-Carlo mean" in report
+    assert "Few trials kept" not in report
+
+
+def test_motion_leaves_out_r_and_t_apart_and_says_when_few_are_kept(tmp_path):
+    """A trial whose t was flipped (a cheirality tie) but whose R is right was left out of R's
+    statistics too; and a noise level where most trials are gross errors gave its coverages
+    without a word. At 20 px (40 trials) a quarter of the rotations and half the translations
+    are gross errors, each left out of its own statistic only."""
+    assert main(["motion", "--sigmas", "20", "--trials", "40", "--out", str(tmp_path), "--no-progress"]) == 0
+    (r,) = list(csv.DictReader(open(tmp_path / "motion.csv")))
+    assert 0 < int(r["R_left_out"]) < int(r["t_left_out"]) < 40 - 4
+    assert "**Few trials kept**" in (tmp_path / "report.md").read_text()
+
+
+@pytest.mark.parametrize("name, sigma, column", [("epipoles", "1.0", "e1_analytical_noisy"), ("motion", "1.0", "t_analytical"),
+                                                 ("selfcalib", "1.0", "fx_weighted_mean")])
+def test_a_noise_level_does_not_depend_on_the_others(tmp_path, name, sigma, column):
+    """One random stream per run made a level's draws depend on the levels before it: rerunning
+    one row with --sigmas did not reproduce it."""
+    trials = "10" if name == "selfcalib" else "40"
+    rows = {}
+    for sigmas in (f"0.5,{sigma}", sigma):
+        out = tmp_path / sigmas
+        assert main([name, "--sigmas", sigmas, "--trials", trials, "--out", str(out), "--no-progress"]) == 0
+        rows[sigmas] = {r["sigma"]: r for r in csv.DictReader(open(out / f"{name}.csv"))}
+    assert rows[sigma][sigma] == rows[f"0.5,{sigma}"][sigma]
+    assert rows[f"0.5,{sigma}"]["0.5"][column] != rows[sigma][sigma][column]
 
 
 def test_selfcalib_tiny(tmp_path):
@@ -167,12 +195,12 @@ def test_good_sigmas_reach_the_experiments(no_runs, tmp_path):
 
 
 def test_motion_too_noisy_for_a_covariance(capsys, tmp_path):
-    """At 100 px almost every trial picks a wrong pose candidate: an error message, not a traceback
-    from a covariance of too few samples."""
+    """At 100 px almost every trial is a gross error: an error message, not a traceback from a
+    covariance of too few samples."""
     with pytest.raises(SystemExit) as exit_info:
         main(["motion", "--sigmas", "100", "--trials", "10", "--out", str(tmp_path), "--no-progress"])
     assert exit_info.value.code == 2
-    assert "trials picked the right pose candidate, fewer than the 4 a covariance needs" in capsys.readouterr().err
+    assert "trials have R within the first-order range, fewer than the 4 a covariance needs" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("argv, hidden, message", [

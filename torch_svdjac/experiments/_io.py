@@ -2,8 +2,11 @@
 from __future__ import annotations
 
 import csv
+import hashlib
 from pathlib import Path
 from typing import Dict, List
+
+import torch
 
 
 class SettingsError(ValueError):
@@ -28,3 +31,11 @@ def pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def level_generator(stream: str, seed: int, sigma: float) -> torch.Generator:
+    """A random stream of its own for one noise level, seeded by ``(stream, seed, σ)``: a level's
+    draws do not depend on which other levels the run has (``--sigmas 1.0`` reproduces the
+    σ = 1.0 row of a run over many levels with the same ``--trials``)."""
+    digest = hashlib.sha256(f"{stream}:{seed}:{float(sigma)!r}".encode()).digest()
+    return torch.Generator().manual_seed(int.from_bytes(digest[:8], "little") >> 1)

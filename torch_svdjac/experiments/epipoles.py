@@ -21,7 +21,7 @@ import torch
 from ..geometry import add_noise, epipoles_with_covariance, fundamental_8point, fundamental_with_covariance, make_scene
 from ..linalg import svd
 from ..uncertainty import chi2_radius, coverage
-from ._io import pyplot, write_rows
+from ._io import level_generator, pyplot, write_rows
 
 QUICK = {"sigmas": [0.1, 0.5, 1.0, 1.5, 2.0], "trials": 200}
 FULL = {"sigmas": [round(0.1 * i, 1) for i in range(1, 21)], "trials": 1000}
@@ -31,11 +31,11 @@ N_POINTS = 50
 
 def run(sigmas: Sequence[float], trials: int, seed: int, out: Path, progress) -> Dict:
     scene = make_scene(n_points=N_POINTS, epipoles=EPIPOLES, generator=torch.Generator().manual_seed(seed))
-    gen = torch.Generator().manual_seed(seed + 1)
-    pick = torch.Generator().manual_seed(seed + 2)  # the paper's noisy sample (apart from gen's stream)
     rows: List[Dict] = []
     clouds = {}
     for sigma in progress(list(sigmas), desc="epipoles: noise levels"):
+        gen = level_generator("epipoles", seed, sigma)
+        pick = level_generator("epipoles-pick", seed, sigma)  # the paper's noisy sample (apart from gen's stream)
         F, cov_F = fundamental_with_covariance(scene.points1[None], scene.points2[None], sigma=sigma)
         analytical = epipoles_with_covariance(F, cov_F)
         p1 = add_noise(scene.points1, sigma, n_samples=trials, generator=gen)

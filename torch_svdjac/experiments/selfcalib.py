@@ -19,7 +19,7 @@ import torch
 
 from ..geometry import add_noise, fundamental_with_covariance, make_scene, self_calibrate
 from ..geometry.scenes import skew
-from ._io import pyplot, write_rows
+from ._io import level_generator, pyplot, write_rows
 
 QUICK = {"sigmas": [0.0, 0.5, 1.0, 2.0, 4.0], "trials": 30}
 FULL = {"sigmas": [round(0.1 * i, 1) for i in range(41)], "trials": 100}
@@ -67,11 +67,10 @@ def _fundamentals(sigma: float, trials: int, gen: torch.Generator):
 
 
 def run(sigmas: Sequence[float], trials: int, seed: int, out: Path, progress) -> Dict:
-    gen = torch.Generator().manual_seed(seed)
     truth = torch.tensor(TRUE_PARAMS, dtype=torch.float64)
     rows: List[Dict] = []
     for sigma in progress(list(sigmas), desc="selfcalib: noise levels"):
-        Fs, covs = _fundamentals(sigma, trials, gen)
+        Fs, covs = _fundamentals(sigma, trials, level_generator("selfcalib", seed, sigma))
         row: Dict = {"sigma": sigma}
         for mode, cov in (("weighted", covs), ("unweighted", None)):
             err = (_params(self_calibrate(Fs, cov, image_size=IMAGE_SIZE)) - truth).abs() / truth  # (trials, 4)
