@@ -36,7 +36,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> svd_jacobian(const at::Tensor& U,
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> svd_with_jacobian(
     const at::Tensor& A, std::optional<double> tol);
 
-// Checks U, S, Vh against each other; returns (M, N, K).
+// ValueError where S has a non-finite entry (an overflowed SVD has no derivative); of_A: the
+// message names the input A whose SVD overflowed, not an argument S.
+void check_singular_values(const at::Tensor& S, int64_t K, const char* op, bool of_A);
+// Checks U, S, Vh against each other and S's values; returns (M, N, K).
 std::tuple<int64_t, int64_t, int64_t> check_factors(const at::Tensor& U, const at::Tensor& S,
                                                     const at::Tensor& Vh, bool full_matrices,
                                                     const char* op);

@@ -204,6 +204,25 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> svd_named(const at::Tensor& A_in,
   return {U.view(batch_shape(A, 2, {M, ku})), S.view(batch_shape(A, 2, {K})), Vh.view(batch_shape(A, 2, {kv, N}))};
 }
 
+void check_singular_values(const at::Tensor& S, int64_t K, const char* op, bool of_A) {
+  // Singular values that overflowed (a finite float32 A with entries near its largest gives
+  // S = inf, as torch.linalg.svd does) have no derivative: every coupling would count as
+  // degenerate and the result would be finite but meaningless. O(K) per matrix.
+  AT_DISPATCH_FLOATING_TYPES(S.scalar_type(), "check_singular_values", [&] {
+    const at::Tensor s = S.contiguous();
+    const scalar_t* p = s.const_data_ptr<scalar_t>();
+    for (int64_t i = 0, n = s.numel(); i < n; ++i)
+      if (!std::isfinite(p[i])) {
+        const at::IntArrayRef batch = S.sizes().slice(0, S.dim() - 1);
+        TORCH_CHECK_VALUE(false, op, of_A ? "(): the singular values of argument 'A' overflow its dtype"
+                                          : "(): argument 'S' has non-finite values",
+                          batch.empty() ? std::string("") : " in the matrix at batch index " + batch_index_string(i / K, batch),
+                          ": singular values that overflowed (e.g. those of a float32 A with entries near 3.4e38) "
+                          "have no derivative; compute the SVD in float64");
+      }
+  });
+}
+
 std::tuple<int64_t, int64_t, int64_t> check_factors(const at::Tensor& U, const at::Tensor& S,
                                                     const at::Tensor& Vh, bool full_matrices,
                                                     const char* op) {
@@ -213,6 +232,7 @@ std::tuple<int64_t, int64_t, int64_t> check_factors(const at::Tensor& U, const a
   check_like(U, U, op, "U", batch_shape(U, 2, {M, full_matrices ? M : K}));
   check_like(S, U, op, "S", batch_shape(U, 2, {K}));
   check_like(Vh, U, op, "Vh", batch_shape(U, 2, {full_matrices ? N : K, N}));
+  check_singular_values(S, K, op, false);
   return {M, N, K};
 }
 

@@ -603,6 +603,7 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> svd_with_jacobian(con
   } else {
     std::tie(U, S, Vh) = svdjac::svd_named(A, false, "svd_jacobian");
   }
+  check_singular_values(S, K, "svd_jacobian", true);
   jacobian_into(flatten_batch(U, 2), flatten_batch(S, 1), flatten_batch(Vh, 2), tol, out);
   const auto [dU, dS, dVh] = out.shaped(A, 2);
   return {U, S, Vh, dU, dS, dVh};

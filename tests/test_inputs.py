@@ -221,6 +221,30 @@ def test_non_finite_input_requiring_grad(bad):
         torch.func.vmap(torch_svdjac.svdvals)(A)
 
 
+@pytest.mark.parametrize("n", [3, 12])  # the fused kernels and LAPACK/BLAS
+def test_overflowed_singular_values_have_no_derivative(n):
+    """A finite float32 A with entries near its largest has S = inf (as torch.linalg.svd
+    gives); every derivative then dropped all couplings as degenerate and came out finite but
+    meaningless (a U-only loss gave a gradient off by ~1). Now the derivatives refuse it."""
+    A = torch.full((2, n, n), 2e38) + 1e37 * torch.eye(n)
+    A[0] = torch.randn(n, n, generator=torch.Generator().manual_seed(0))
+    U, S, Vh = torch_svdjac.svd(A)
+    assert bool(torch.isinf(S[1, 0])) and bool(torch.isfinite(S[0]).all())  # the forward is torch's
+    A.requires_grad_()
+    with pytest.raises(ValueError, match=r"svd_backward\(\): argument 'S' has non-finite values in the matrix at batch index \(1,\)"):
+        torch_svdjac.svd(A).U[..., 0].sum().backward()
+    with pytest.raises(ValueError, match=r"svd_jvp\(\): argument 'S' has non-finite values"):
+        torch.func.jvp(lambda a: torch_svdjac.svd(a).U, (A.detach(),), (torch.ones_like(A),))
+    with pytest.raises(ValueError, match=r"svd_jacobian\(\): the singular values of argument 'A' overflow its dtype in the matrix at batch index \(1,\)"):
+        torch_svdjac.svd_jacobian(A.detach())
+    with pytest.raises(ValueError, match=r"svd_jacobian\(\): argument 'S' has non-finite values"):
+        torch.ops.svdjac.svd_jacobian(U, S, Vh, None)
+    S64 = torch.tensor([2.0, float("nan"), 0.5], dtype=torch.float64)  # a NaN factor, passed by hand
+    with pytest.raises(ValueError, match="argument 'S' has non-finite values"):
+        torch.ops.svdjac.svd_backward(None, torch.ones(3, dtype=torch.float64), None, torch.eye(3, dtype=torch.float64),
+                                      S64, torch.eye(3, dtype=torch.float64), False, None)
+
+
 # --------------------------------------------------------------------------- layouts
 def _base(gen, shape):
     return torch.randn(shape, generator=gen, dtype=torch.float64)
