@@ -89,7 +89,8 @@ def test_reference_backward_at_tiny_scale_is_the_scaled_gradient(gen, dtype, c, 
 @pytest.mark.parametrize("n", [3, 10])
 @pytest.mark.parametrize("dtype, c, gap", TINY)
 def test_jacobian_columns_of_separated_vectors_at_tiny_scale(gen, n, dtype, c, gap):
-    """dU[:, k] of a separated s_k scales as 1/c; those of the close pair truly overflow."""
+    """dU[:, k] of a separated s_k scales as 1/c. Those of the close pair overflow here; where
+    1/gap overflows but its entries would fit, they come out inf or NaN (README, a known limit)."""
     A = spectrum_matrix(gen, n, gap, dtype)
     J1, Jc = torch_svdjac.svd_jacobian(A), torch_svdjac.svd_jacobian(A * c)
     ref = reference.svd_jacobian(*reference.svd(A * c))
