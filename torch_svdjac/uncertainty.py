@@ -54,6 +54,17 @@ def _sandwich(J: Tensor, C: Optional[Tensor] = None) -> Tensor:
 _COVARIANCE_TOL = 1e-2
 
 
+def _asymmetric(C: Tensor) -> Tensor:
+    """Where covariances ``C (*, D, D)`` are asymmetric beyond rounding (a mask over ``*``)."""
+    return (C - C.mT).abs().amax((-2, -1)) > _COVARIANCE_TOL * C.abs().amax((-2, -1))
+
+
+def _indefinite(evals: Tensor) -> Tensor:
+    """Where covariances with ascending eigenvalues ``evals (*, D)`` (of any positive scaling)
+    are indefinite beyond rounding (a mask over ``*``)."""
+    return evals[..., 0] < -_COVARIANCE_TOL * evals[..., -1].clamp_min(0)
+
+
 def _check_int(value, name: str, op: str, low: int, high: Optional[int] = None) -> int:
     """An integer argument in [low, high]: TypeError for a non-integer type (bool included),
     ValueError outside the range."""
@@ -90,8 +101,8 @@ def _check_points(x, x_name: str, mean, cov, op: str, batched: bool = False) -> 
             raise ValueError(f"{op}(): argument '{name}' has non-finite values")
     # eigh would read one triangle only: an asymmetric cov gave the distances of another matrix.
     # Rounding-level asymmetry is symmetrised in _mahalanobis; clearly asymmetric input is refused.
-    asymmetry, size = float((cov - cov.mT).detach().abs().max()), float(cov.detach().abs().max())
-    if asymmetry > _COVARIANCE_TOL * size:
+    if bool(_asymmetric(cov.detach())):
+        asymmetry, size = float((cov - cov.mT).detach().abs().max()), float(cov.detach().abs().max())
         raise ValueError(f"{op}(): argument 'cov' is not symmetric (|cov - covᵀ| up to {asymmetry:.3g}, |cov| up to {size:.3g})")
 
 
@@ -305,7 +316,7 @@ def _mahalanobis(x: Tensor, mean: Tensor, cov: Tensor, rank: Optional[int], op: 
     scale = float(evals.abs().max())
     # Rounding leaves negative eigenvalues in singular covariances (cov_R: 10-40 eps λ_max; a
     # float32 one: up to 1.4e-4 λ_max); only clearly indefinite ones are refused.
-    if float(evals[0]) < -_COVARIANCE_TOL * scale:
+    if bool(_indefinite(evals)):
         raise ValueError(
             f"{op}(): argument 'cov' is not positive semi-definite (eigenvalues from {float(evals[0]) * u:.3g} to "
             f"{float(evals[-1]) * u:.3g})"

@@ -480,8 +480,6 @@ def test_refinement_converges_or_says_so():
     accepted and refused steps, and its default 20 iterations stopped far from the minimum, with
     a covariance too small (seeds 0 and 10 here: 0.26 and 0.04 of the converged trace) and no
     warning. Now it converges within the default, and a too-small budget warns."""
-    import warnings
-
     for seed in (0, 10):
         s = make_scene(n_points=40, epipoles=PAPER_EPIPOLES, depth=(40.0, 100.0), generator=torch.Generator().manual_seed(seed))
         g = torch.Generator().manual_seed(100 + seed)

@@ -19,7 +19,7 @@ from torch._C._functorch import (
     maybe_get_level,
 )
 
-from ..uncertainty import _COVARIANCE_TOL
+from ..uncertainty import _asymmetric, _indefinite
 
 
 def values(x: Tensor) -> Tensor:
@@ -114,19 +114,17 @@ def check_weights(weights, points: Tensor, op: str) -> None:
 
 def check_covariance(cov: Tensor, name: str, op: str) -> None:
     """ValueError where a covariance ``(*batch, D, D)`` is clearly not one, by the package's one
-    rule (``uncertainty._COVARIANCE_TOL``, where its reasons are written):
+    rule (``uncertainty._asymmetric`` and ``_indefinite``; its reasons at ``_COVARIANCE_TOL``):
     asymmetric by more than 1e-2 of its largest entry, or with an eigenvalue below −1e-2 · λ_max.
     Called after the finiteness check."""
     if cov.numel() == 0:
         return
     C = values(cov)
-    size = C.abs().amax((-2, -1))
-    asymmetric = (C - C.mT).abs().amax((-2, -1)) > _COVARIANCE_TOL * size
+    asymmetric = _asymmetric(C)
     if bool(asymmetric.any()):
         raise ValueError(f"{op}(): argument '{name}' is not symmetric{_where(asymmetric)} "
                          "(beyond rounding; if it is a covariance, symmetrise it: 0.5 * (C + C.mT))")
-    evals = torch.linalg.eigvalsh(0.5 * (C + C.mT))
-    indefinite = evals[..., 0] < -_COVARIANCE_TOL * evals[..., -1].clamp_min(0)
+    indefinite = _indefinite(torch.linalg.eigvalsh(0.5 * C + 0.5 * C.mT))  # (C + Cᵀ overflows near max)
     if bool(indefinite.any()):
         raise ValueError(f"{op}(): argument '{name}' is not positive semi-definite{_where(indefinite)} "
                          "(a covariance has no negative eigenvalues)")

@@ -324,10 +324,6 @@ def _scaled_covariance(sigma, J: Tensor, op: str) -> Tensor:
     cov = _sandwich(sigma * J)
     overflow = ~torch.isfinite(values(cov)).flatten(-2).all(-1)
     if bool(overflow.any()):
-        unusable = ~torch.isfinite(values(J)).flatten(-2).all(-1)
-        if bool(unusable.any()):  # not sigma's doing
-            raise ValueError(f"{op}(): the Jacobian of F in the points is not finite at batch index "
-                             f"{first_bad(unusable)}: degenerate or extreme correspondences")
         given = float(values(sigma).max()) if isinstance(sigma, Tensor) else sigma
         hint = "float64 or a smaller sigma" if J.dtype != torch.float64 else "a smaller sigma, or pixels in other units"
         raise ValueError(f"{op}(): argument 'sigma' ({given:g}) is too large: the covariance overflows {J.dtype} "

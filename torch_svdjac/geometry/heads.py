@@ -80,7 +80,7 @@ class _ThroughFundamental(nn.Module):
 
     @sigma.setter
     def sigma(self, value) -> None:
-        self.fundamental.sigma = _fixed_sigma(value, type(self).__name__)
+        self.fundamental._sigma = _fixed_sigma(value, type(self).__name__)  # checked once, by this head's name
 
 
 class EpipoleCovarianceHead(_ThroughFundamental):
@@ -95,7 +95,8 @@ class EpipoleCovarianceHead(_ThroughFundamental):
 
     def __init__(self, sigma: float = 1.0):
         super().__init__()
-        self.fundamental = FundamentalCovarianceHead(_fixed_sigma(sigma, type(self).__name__))
+        self.fundamental = FundamentalCovarianceHead()
+        self.sigma = sigma  # checked under this head's name
 
     def forward(self, points1: Tensor, points2: Tensor, weights: Optional[Tensor] = None) -> Epipoles:
         return epipoles_with_covariance(*self.fundamental(points1, points2, weights))
@@ -117,9 +118,10 @@ class RelativePoseCovarianceHead(_ThroughFundamental):
                 raise TypeError(f"{op}(): argument '{name}' requires grad, but the head keeps its intrinsics fixed; "
                                 "for learned intrinsics call essential_from_fundamental_with_covariance and "
                                 "motion_with_covariance")
-        self.fundamental = FundamentalCovarianceHead(_fixed_sigma(sigma, op))
-        self.register_buffer("K1", K1.detach().clone())  # a buffer: no graph (deepcopy refused one)
-        self.register_buffer("K2", K2.detach().clone())
+        self.fundamental = FundamentalCovarianceHead()
+        self.sigma = sigma  # checked under this head's name
+        self.register_buffer("K1", K1.clone())  # buffers: the head's own copies
+        self.register_buffer("K2", K2.clone())
 
     def forward(self, points1: Tensor, points2: Tensor, weights: Optional[Tensor] = None) -> RelativePose:
         if isinstance(points1, Tensor) and points1.dtype != self.K1.dtype:
