@@ -225,7 +225,8 @@ def test_non_finite_input_requiring_grad(bad):
 def test_overflowed_singular_values_have_no_derivative(n):
     """A finite float32 A with entries near its largest has S = inf (as torch.linalg.svd
     gives); every derivative then dropped all couplings as degenerate and came out finite but
-    meaningless (a U-only loss gave a gradient off by ~1). Now the derivatives refuse it."""
+    meaningless (with a NaN put into S by hand, a gradient off by 0.78-0.93). Now the
+    derivatives refuse it."""
     A = torch.full((2, n, n), 2e38) + 1e37 * torch.eye(n)
     A[0] = torch.randn(n, n, generator=torch.Generator().manual_seed(0))
     U, S, Vh = torch_svdjac.svd(A)
