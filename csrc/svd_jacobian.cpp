@@ -50,6 +50,11 @@ bool wide_vectors() {
 }
 const bool kWideVectors = wide_vectors();
 
+// Blocks of the answer this large or larger prefetch the next block while they are written:
+// at 32 x 32 (8 KB blocks in float64) that took 9-12 % off the call on an AVX2 machine with a
+// 32 MB L3 (in-process A/B); smaller blocks lost 4-10 % (docs/performance.md).
+constexpr int64_t kPrefetchBlockBytes = 8192;
+
 // out[r * ldo + c] = sum_m coef[r * K + m] R[m * ldr + c] for r < RB, c < V W, with W lanes of
 // BYTES bytes: a register block of RB x V vectors of accumulators, so that each vector of R
 // loaded serves RB multiply-adds.
@@ -133,13 +138,18 @@ SVDJAC_INLINE void rows_times(scalar_t* __restrict__ out, int64_t ldo, const sca
 }
 
 // o[i, j] = X[i * xs] V[j] + Ut[i] Y[j] for rows i0 <= i < i1 of an M x N block of the answer.
+// With `next` (the block written after this one, or null), row i also prefetches row i of it.
 template <typename scalar_t>
 SVDJAC_INLINE void block(scalar_t* __restrict__ o, const scalar_t* __restrict__ X, int64_t xs,
                          const scalar_t* __restrict__ Y, const scalar_t* __restrict__ V,
-                         const scalar_t* __restrict__ Ut, int64_t i0, int64_t i1, int64_t N) {
+                         const scalar_t* __restrict__ Ut, int64_t i0, int64_t i1, int64_t N,
+                         const scalar_t* next) {
   for (int64_t i = i0; i < i1; ++i) {
     const scalar_t xi = X[i * xs], ui = Ut[i];
     scalar_t* __restrict__ row = o + i * N;
+    if (next)
+      for (int64_t j = 0; j < N; j += kLineBytes / int64_t(sizeof(scalar_t)))
+        __builtin_prefetch(next + i * N + j, 1, 3);
     for (int64_t j = 0; j < N; ++j) row[j] = xi * V[j] + ui * Y[j];
   }
 }
@@ -167,7 +177,8 @@ class JacobianKernel {
   static constexpr int64_t line(int64_t n) { return (n + kLine - 1) / kLine * kLine; }
 
   JacobianKernel(int64_t M, int64_t N, int64_t K, std::optional<double> tol)
-      : M_(MC ? MC : M), N_(NC ? NC : N), K_(MC && NC ? std::min(MC, NC) : K), tol_(tol) {}
+      : M_(MC ? MC : M), N_(NC ? NC : N), K_(MC && NC ? std::min(MC, NC) : K), tol_(tol),
+        prefetch_(M_ * N_ * int64_t(sizeof(scalar_t)) >= kPrefetchBlockBytes) {}
 
   // Per-matrix scratch: Ut (K, M), V (N, K), E, F and the transposes of C+/2 and C-/2
   // (K, K), rho_u, rho_v (K).
@@ -306,7 +317,12 @@ class JacobianKernel {
                                   scalar_t* work, int half) const {
     const Rows p = rows_of(q);
     const int64_t mid = (p.count + 1) / 2;
-    writes<RB>(x, scratch, p.k, p.left, p.r0, work, half ? mid : 0, half ? p.count : mid);
+    scalar_t* after = nullptr;  // the first block of piece q + 1
+    if (prefetch_ && q + 1 < pieces()) {
+      const Rows n = rows_of(q + 1);
+      after = n.left ? x.dU + (n.r0 * K_ + n.k) * M_ * N_ : x.dVh + (n.k * N_ + n.r0) * M_ * N_;
+    }
+    writes<RB>(x, scratch, p.k, p.left, p.r0, work, half ? mid : 0, half ? p.count : mid, p.count, after);
   }
 
   SVDJAC_INLINE void write_dS(const Matrix<scalar_t>& x, const scalar_t* scratch, int64_t k) const {
@@ -361,9 +377,12 @@ class JacobianKernel {
 
   // Blocks of rows r0 + r, r_begin <= r < r_end, of dU[:, k] (left) or dVh[k] (right):
   //   dU[a, k] = X1 V_k^T + U_k Y1^T,   dVh[k, b] = X2 V_k^T + U_k Y2^T with X2[k, b, :] = Y1[k, :, b].
+  // Where prefetch_, each block prefetches the next: that of row r + 1 while r + 1 < count, else
+  // `after` (null: none).
   template <int B>
   SVDJAC_INLINE void writes(const Matrix<scalar_t>& x, const scalar_t* scratch, int64_t k, bool left,
-                            int64_t r0, scalar_t* work, int64_t r_begin, int64_t r_end) const {
+                            int64_t r0, scalar_t* work, int64_t r_begin, int64_t r_end,
+                            int64_t count = 0, const scalar_t* after = nullptr) const {
     const int64_t M = MC ? MC : M_, N = NC ? NC : N_, K = MC && NC ? std::min(MC, NC) : K_;
     Layout p = layout(const_cast<scalar_t*>(scratch));
     const Work t = work_layout(work, k);
@@ -373,16 +392,20 @@ class JacobianKernel {
       if (left) {
         const int64_t c0 = MC && NC ? 0 : row / 8 * 8;
         scalar_t* o = x.dU + (row * K + k) * M * N;
-        block(o, t.X1 + row, M, t.Y1 + row * N, V, Uk, 0, c0, N);    // X1[k, row, i] = X1[k, i, row]
-        block(o, t.X1 + row * M, 1, t.Y1 + row * N, V, Uk, c0, M, N);
+        const scalar_t* next = !prefetch_ ? nullptr : r + 1 < count ? o + K * M * N : after;
+        block(o, t.X1 + row, M, t.Y1 + row * N, V, Uk, 0, c0, N, next);  // X1[k, row, i] = X1[k, i, row]
+        block(o, t.X1 + row * M, 1, t.Y1 + row * N, V, Uk, c0, M, N, next);
       } else {
-        block(x.dVh + (k * N + row) * M * N, t.Y1 + row, N, t.Y2 + row * N, V, Uk, 0, M, N);  // X2 = Y1^T
+        scalar_t* o = x.dVh + (k * N + row) * M * N;
+        const scalar_t* next = !prefetch_ ? nullptr : r + 1 < count ? o + M * N : after;
+        block(o, t.Y1 + row, N, t.Y2 + row * N, V, Uk, 0, M, N, next);  // X2 = Y1^T
       }
     }
   }
 
   int64_t M_, N_, K_;
   std::optional<double> tol_;
+  bool prefetch_;  // whether blocks prefetch the next (blocks of kPrefetchBlockBytes or more)
 };
 
 // Drivers (SVDJAC_HOT_FMA clones each): whole matrices [m0, m1) of a batch, or the pieces
