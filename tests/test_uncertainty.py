@@ -436,9 +436,50 @@ def test_mahalanobis_gradient_with_a_rank_below_the_covariances(gen):
     C = (B @ B.T).requires_grad_()
     r = mahalanobis(x, m, C, rank=2)
     torch.testing.assert_close(J, torch.stack([torch.autograd.grad(r[i], C, retain_graph=True)[0] for i in range(3)]))
+    (g,) = torch.autograd.grad(mahalanobis(x, m, C, rank=2).sum(), C, create_graph=True)
     with pytest.raises(NotImplementedError, match="second derivatives with a 'rank' below the covariance's own"):
-        torch.autograd.grad(mahalanobis(x, m, C, rank=2).sum(), C, create_graph=True)
+        torch.autograd.grad(g.sum(), C)
     # at the covariance's own rank (dropped eigenvalues zero), twice differentiable: above
+
+
+def test_truncated_mahalanobis_in_forward_mode_and_second_order_refused(gen):
+    """The truncated path (a rank below cov's; float32's default rank reaches it too) had no
+    jvp or vmap rule, so jacfwd and forward AD failed inside torch; and second derivatives were
+    refused by asking which transforms were active, which missed jacrev(jacrev) (its inner
+    backward saw one Grad level): it returned a Hessian 0.12 off. Now forward mode gives
+    reverse mode's numbers, and every second-order composition raises."""
+    m = torch.zeros(3, dtype=torch.float64)
+    L = torch.randn(3, 3, generator=gen, dtype=torch.float64)
+    C = L @ L.T + 0.5 * torch.eye(3, dtype=torch.float64)
+    x = torch.randn(4, 3, generator=gen, dtype=torch.float64)
+    in_cov = lambda c: mahalanobis(x, m, c, rank=2)  # noqa: E731
+    in_x = lambda y: mahalanobis(y, m, C, rank=2)  # noqa: E731
+    for f, arg in ((in_cov, C), (in_x, x)):
+        J = torch.func.jacrev(f)(arg)
+        assert float(J.abs().max()) > 0.05
+        torch.testing.assert_close(torch.func.jacfwd(f)(arg), J, rtol=0, atol=1e-14)
+        t = torch.randn(arg.shape, generator=gen, dtype=torch.float64)
+        _, jvp = torch.func.jvp(f, (arg,), (t,))
+        torch.testing.assert_close(jvp, (J * t).flatten(1).sum(1), rtol=0, atol=1e-14)
+    with torch.autograd.forward_ad.dual_level():
+        tangent = torch.randn(3, 3, generator=gen, dtype=torch.float64)
+        r = in_cov(torch.autograd.forward_ad.make_dual(C, tangent))
+        J = torch.func.jacrev(in_cov)(C)
+        torch.testing.assert_close(torch.autograd.forward_ad.unpack_dual(r).tangent, (J * tangent).sum((1, 2)))
+    # float32 with eigenvalues below its resolution: the default rank truncates them
+    small = torch.diag(torch.tensor([1.0, 1e-9, 5e-10]))
+    assert torch.func.jacfwd(lambda y: mahalanobis(y, torch.zeros(3), small))(x.float()).shape == (4, 4, 3)
+    second_order = {
+        "jacrev(jacrev)": lambda f: torch.func.jacrev(torch.func.jacrev(f)),
+        "jacfwd(jacfwd)": lambda f: torch.func.jacfwd(torch.func.jacfwd(f)),
+        "jacfwd(jacrev)": lambda f: torch.func.jacfwd(torch.func.jacrev(f)),
+        "jacrev(jacfwd)": lambda f: torch.func.jacrev(torch.func.jacfwd(f)),
+        "hessian": torch.func.hessian,
+    }
+    for name, transform in second_order.items():
+        for f, arg in ((in_cov, C), (in_x, x)):
+            with pytest.raises(NotImplementedError, match="second derivatives with a 'rank' below"):
+                transform(lambda a: f(a).sum())(arg)
 
 
 def test_rank_split_check_uses_the_dtype_and_the_pair():

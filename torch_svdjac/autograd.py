@@ -59,11 +59,15 @@ def _plain_eager(A: Tensor) -> bool:
     )
 
 
+def _nested_jvp() -> bool:
+    """Inside an autograd.Function's jvp rule: whether an outer jvp level is active. Such a
+    level does not differentiate the rule (measured with torch 2.15: jvp-of-jvp and
+    jacfwd(jacfwd(.)) come out as silent zeros)."""
+    return sum(i.key() == TransformType.Jvp for i in retrieve_all_functorch_interpreters()) > 1
+
+
 def _refuse_forward_over_forward() -> None:
-    # An outer jvp level does not differentiate an autograd.Function's jvp rule (measured
-    # with torch 2.15: jvp-of-jvp and jacfwd(jacfwd(.)) come out as silent zeros).
-    jvps = sum(i.key() == TransformType.Jvp for i in retrieve_all_functorch_interpreters())
-    if jvps > 1:
+    if _nested_jvp():
         raise NotImplementedError(
             "svd(): forward-over-forward differentiation (torch.func.jvp of a jvp, "
             "jacfwd(jacfwd(...))) is not supported: PyTorch does not differentiate an "

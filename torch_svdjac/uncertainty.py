@@ -13,6 +13,7 @@ from typing import Callable, Optional, Tuple
 import torch
 from torch import Tensor
 
+from .autograd import _nested_jvp
 from .linalg import _describe_number
 
 __all__ = ["chi2_radius", "covariance_of", "coverage", "mahalanobis", "propagate_covariance"]
@@ -280,7 +281,7 @@ def mahalanobis(x: Tensor, mean: Tensor, cov: Tensor, *, rank: Optional[int] = N
     eigenvalues left out are zero to rounding (any full-rank ``cov``; the default rank in
     float64) the derivatives in ``cov`` are those of the pseudo-inverse of constant rank, to any
     order; with a ``rank`` that leaves out non-zero eigenvalues they are those of the truncated
-    spectral inverse, first order only (second derivatives raise). Its checks read values, so it does not run under ``vmap``
+    spectral inverse, first order only, in reverse and forward mode (second derivatives raise). Its checks read values, so it does not run under ``vmap``
     (``x`` takes any batch dims instead); ``torch.func.jacrev`` works.
 
     Raises:
@@ -374,17 +375,37 @@ def _kept_reciprocals(evals: Tensor, rank: int) -> Tensor:
     return inv
 
 
-def _differentiated_again() -> bool:
-    """Inside a backward: whether its result will be differentiated again (create_graph=True in
-    plain autograd; a second grad or jvp level under torch.func, whose own level runs this
-    backward with grad mode on)."""
-    from torch._C._functorch import TransformType, get_interpreter_stack
-    from torch._functorch.pyfunctorch import retrieve_all_functorch_interpreters
+_SECOND_ORDER = (
+    "mahalanobis(): second derivatives with a 'rank' below the covariance's own (truncated non-zero "
+    "eigenvalues) are not supported; pass the covariance's rank, or compute in float64"
+)
 
-    if get_interpreter_stack() is None:
-        return torch.is_grad_enabled()
-    levels = [i.key() for i in retrieve_all_functorch_interpreters()]
-    return sum(k in (TransformType.Grad, TransformType.Jvp) for k in levels) > 1
+
+class _FirstOrderOnly(torch.autograd.Function):
+    """``value``, a first derivative of _TruncatedQuadratic, whose own derivatives raise:
+    differentiating it again — by autograd, any torch.func transform or forward AD, in x or in
+    cov — raises instead of treating V and λ as constants. ``cs`` is an input so that a
+    derivative in cov reaches this Function even where ``value`` (computed from the detached V
+    and λ) does not depend on cov. (Asking which transforms are active missed some: under
+    jacrev(jacrev) the inner backward saw [Grad, Vmap].)"""
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(value, cs):
+        return value.clone()
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        pass
+
+    @staticmethod
+    def backward(ctx, g):
+        raise NotImplementedError(_SECOND_ORDER)
+
+    @staticmethod
+    def jvp(ctx, value_t, cs_t):
+        raise NotImplementedError(_SECOND_ORDER)
 
 
 class _TruncatedQuadratic(torch.autograd.Function):
@@ -392,7 +413,9 @@ class _TruncatedQuadratic(torch.autograd.Function):
     derivatives: in d, 2 Λ_r⁺ d; in cs, V (G ∘ aaᵀ) Vᵀ with a = Vᵀ d and G the divided
     differences of g(λ) = 1/λ (kept), 0 (dropped) (Daleckii & Krein): −1/(λ_k λ_l) for two kept,
     1/(λ_k (λ_k − λ_j)) for kept k and dropped j (a gap: the rank splits no cluster), 0 for two
-    dropped. Second derivatives are refused (V and λ are constants here)."""
+    dropped. In reverse and forward mode; second derivatives raise (V and λ are constants here)."""
+
+    generate_vmap_rule = True
 
     @staticmethod
     def forward(cs, d, rank, evals, evecs):
@@ -403,30 +426,44 @@ class _TruncatedQuadratic(torch.autograd.Function):
     def setup_context(ctx, inputs, output):
         _, d, rank, evals, evecs = inputs
         ctx.rank = rank
-        ctx.save_for_backward(d, evals, evecs)
+        ctx.save_for_backward(inputs[0], d, evals, evecs)
+        ctx.save_for_forward(inputs[0], d, evals, evecs)
 
     @staticmethod
-    def backward(ctx, g):
-        if _differentiated_again():
-            raise NotImplementedError(
-                "mahalanobis(): second derivatives with a 'rank' below the covariance's own (truncated non-zero "
-                "eigenvalues) are not supported; pass the covariance's rank, or compute in float64"
-            )
-        d, evals, evecs = ctx.saved_tensors
+    def _coefficients(ctx):
+        """a = Vᵀ d (*, D), the kept 1/λ (D,), the divided differences G (D, D), V and cs."""
+        cs, d, evals, evecs = ctx.saved_tensors
         r, D = ctx.rank, evals.shape[-1]
         inv = _kept_reciprocals(evals, r)
-        a = d @ evecs  # (*, D)
         kept = torch.zeros(D, dtype=torch.bool, device=evals.device)
         kept[-r:] = True
         one = kept[:, None] & ~kept[None, :]  # k kept (row), j dropped (column)
         gap = torch.where(one, evals[:, None] - evals[None, :], 1.0)
         C = torch.where(one, inv[:, None] / gap, 0.0)
         G = -inv[:, None] * inv[None, :] + C + C.mT  # (the product is 0 unless both are kept)
+        return d @ evecs, inv, G, evecs, cs
+
+    @staticmethod
+    def backward(ctx, g):
+        a, inv, G, evecs, cs = _TruncatedQuadratic._coefficients(ctx)
+        D = evecs.shape[-1]
         ga = a * g.unsqueeze(-1)
         A2 = ga.reshape(-1, D).mT @ a.reshape(-1, D)  # Σ g_i a_i a_iᵀ
         g_cs = evecs @ (G * A2) @ evecs.mT
         g_d = 2 * (ga * inv) @ evecs.mT
-        return g_cs, g_d, None, None, None
+        return _FirstOrderOnly.apply(g_cs, cs), _FirstOrderOnly.apply(g_d, cs), None, None, None
+
+    @staticmethod
+    def jvp(ctx, cs_t, d_t, rank_t, evals_t, evecs_t):
+        if _nested_jvp():  # an outer jvp would not see this rule: zeros, not an error
+            raise NotImplementedError(_SECOND_ORDER)
+        a, inv, G, evecs, cs = _TruncatedQuadratic._coefficients(ctx)
+        out = torch.zeros_like(a[..., 0])
+        if cs_t is not None:  # aᵀ (G ∘ Vᵀ dcs V) a
+            out = out + ((a @ (G * (evecs.mT @ cs_t @ evecs))) * a).sum(-1)
+        if d_t is not None:  # 2 (Λ_r⁺ d) · dd
+            out = out + 2 * (a * inv * (d_t @ evecs)).sum(-1)
+        return _FirstOrderOnly.apply(out, cs)
 
 
 def coverage(samples: Tensor, mean: Tensor, cov: Tensor, p: float = 0.75, *, rank: Optional[int] = None) -> float:
