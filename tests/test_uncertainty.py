@@ -79,6 +79,9 @@ def test_covariance_of_checks_arguments():
         covariance_of(torch.sin, torch.zeros(2), torch.eye(2), mode="central")
     with pytest.raises(ValueError, match="cov_x"):
         covariance_of(torch.sin, torch.zeros(2), torch.eye(3))
+    for mode in ("rev", "fwd"):  # torch.func's own errors named no argument
+        with pytest.raises(TypeError, match="argument 'x' must be a floating-point tensor, got torch.int64"):
+            covariance_of(lambda t: 2 * t.double(), torch.ones(3, dtype=torch.long), torch.eye(3, dtype=torch.long), mode=mode)
 
 
 @pytest.mark.parametrize("dof", [1, 2, 3, 7])

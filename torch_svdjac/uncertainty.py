@@ -169,6 +169,9 @@ def covariance_of(
         x: the point (any shape); ``cov_x``: ``(X, X)`` covariance of ``x.flatten()``.
         mode: ``"rev"`` (``jacrev``: cheaper when y is smaller than x) or ``"fwd"`` (``jacfwd``).
 
+    As in :func:`propagate_covariance`, the values of ``cov_x`` are taken as given (a NaN in it
+    gives NaN in ``Λ_y``); shapes, dtypes and devices are checked.
+
     Returns:
         ``y`` and the ``(Y, Y)`` covariance of ``y.flatten()``.
 
@@ -185,6 +188,8 @@ def covariance_of(
         raise TypeError(f"covariance_of(): argument 'fn' must be callable, got {type(fn).__name__}")
     _check_tensor(x, "x", "covariance_of")
     _check_tensor(cov_x, "cov_x", "covariance_of")
+    if not x.is_floating_point():  # (torch.func would say "only Tensors of floating point dtype can require gradients")
+        raise TypeError(f"covariance_of(): argument 'x' must be a floating-point tensor, got {x.dtype}")
     if cov_x.dtype != x.dtype:
         raise TypeError(f"covariance_of(): argument 'cov_x' must have the dtype of 'x' ({x.dtype}), got {cov_x.dtype}")
     if cov_x.device != x.device:
@@ -221,6 +226,10 @@ def _check_probability(p, op: str) -> None:
 def chi2_radius(p: float, dof: int) -> float:
     r"""The radius k with P(χ²_dof ≤ k²) = p: a point at Mahalanobis distance ≤ k lies inside the
     p-ellipse (paper §3.2: k = 1.665 for p = 0.75, dof = 2).
+
+    Accuracy: about 1e-9 relative in k up to dof = 10⁶. Above, in the far lower tail, torch's
+    regularised incomplete gamma loses digits: at p = 1e-8, k differs from the Wilson–Hilferty
+    approximation (far more accurate there) by 1.5e-7 relative at dof = 10⁷ and 3.6e-6 at 10⁹.
 
     Example:
         >>> round(chi2_radius(0.75, 2), 3)
