@@ -84,6 +84,7 @@ def test_noise_free_recovery_general_intrinsics():
     assert float(((params(got) - params(K)).abs() / params(K)).max()) < 1e-6
 
 
+@pytest.mark.filterwarnings("ignore:self_calibrate:RuntimeWarning")  # some are still moving after 100 iterations
 def test_noisy_problems_stay_plausible():
     """15 points per displacement at σ = 4 px: without the box of plausible intrinsics some
     problems run off to |K| ~ 1e10 (the residuals flatten out as K grows); with it every
@@ -300,3 +301,49 @@ def test_self_calibrate_reads_init_up_to_scale():
     for c in (2.0, -3.0):
         got = self_calibrate(Fs, image_size=(640, 480), init=c * K, iterations=0)
         torch.testing.assert_close(got[0], K, rtol=1e-15, atol=0)
+
+
+def test_critical_motions_refused_at_the_solution():
+    """Rotations all about one axis leave fy undetermined (the residuals are below 1e-19 for
+    every fy from 500 to 2000): the Jacobian is regular at the start (s_4 = 2.9e-6) but not at
+    the solution (1e-21), and a wrong K (fy = 980 for 860) came back without an error."""
+    import math
+
+    from torch_svdjac.geometry.scenes import skew
+
+    axis = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    K = torch.tensor([[900.0, 0, 310], [0, 860, 250], [0, 0, 1]], dtype=torch.float64)
+    R = torch.linalg.matrix_exp(skew(axis * math.radians(30)))
+    ts = [torch.tensor(v, dtype=torch.float64) for v in ((1.0, 0.1, 0.2), (0.1, 1.0, 0.3), (0.7, -0.5, 0.5))]
+    Fs = torch.stack([make_scene(R=R, t=t, K=K).F for t in ts])[None]
+    with pytest.raises(ValueError, match="do not determine the intrinsics at the solution"):
+        self_calibrate(Fs, image_size=(640, 480))
+
+
+def test_iteration_budget_warns_when_it_runs_out():
+    Fs = torch.stack([s.F for s in scenes(0)])[None]
+    with pytest.warns(RuntimeWarning, match="1 of 1 problems \\(the first: 0\\) was still moving after 2 iterations"):
+        self_calibrate(Fs, image_size=(640, 480), iterations=2)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        self_calibrate(Fs, image_size=(640, 480))  # converges: no warning
+
+
+def test_weights_invariant_to_extreme_scales_of_F():
+    """The covariances were divided by |F|², which over- or underflows at |F| ~ 1e±160: Fs ·
+    1e160 silently lost its weights (the unweighted answer), Fs · 1e-160 raised."""
+    gen = torch.Generator().manual_seed(2)
+    Fs, covs = [], []
+    for seed in range(3):
+        F, C = noisy_problem(seed, 1.0, gen)
+        Fs.append(F)
+        covs.append(C)
+    Fs, covs = torch.stack(Fs), torch.stack(covs)
+    weighted = params(self_calibrate(Fs, covs, image_size=(640, 480)))
+    assert float((weighted - params(self_calibrate(Fs, None, image_size=(640, 480)))).abs().max()) > 0.1
+    for c, cc in ((1e160, 1.0), (1e-160, 1.0), (1e200, 1e300), (1e-200, 1e50)):
+        # (to the iteration's stopping rule, up to 2e-5 px here; the bug moved the answer by 3.5-51 px)
+        torch.testing.assert_close(params(self_calibrate(Fs * c, covs * cc, image_size=(640, 480))), weighted,
+                                   rtol=0, atol=1e-3)

@@ -147,3 +147,17 @@ def test_add_noise_follows_the_points_device():
     cpu = add_noise(torch.zeros(5, 2, dtype=D), 1.0, generator=torch.Generator().manual_seed(0))
     again = add_noise(torch.zeros(5, 2, dtype=D), 1.0, generator=torch.Generator().manual_seed(0))
     assert torch.equal(cpu, again) and bool((cpu != 0).all())
+
+
+def test_depths_whatever_the_scale_of_K():
+    """K is defined up to scale, but the depths were z · K⁻¹uv without dividing by its third
+    coordinate: K = 2 K₀ put the points at depths 2–5 instead of 4–10, and K = −K₀ behind
+    camera 1 (no common field of view)."""
+    K0 = torch.tensor([[800.0, 0, 320], [0, 800, 240], [0, 0, 1]], dtype=D)
+    ref = make_scene(K=K0, n_points=50, generator=torch.Generator().manual_seed(3))
+    assert float(ref.X[:, 2].min()) >= 4.0 and float(ref.X[:, 2].max()) <= 10.0
+    for c in (2.0, 0.1, -1.0):
+        s = make_scene(K=c * K0, n_points=50, generator=torch.Generator().manual_seed(3))
+        torch.testing.assert_close(s.X, ref.X, rtol=1e-14, atol=1e-14)
+        torch.testing.assert_close(s.points1, ref.points1, rtol=1e-14, atol=0)
+        torch.testing.assert_close(s.points2, ref.points2, rtol=1e-14, atol=0)

@@ -17,7 +17,8 @@ from typing import Dict, List, Sequence
 
 import torch
 
-from ..geometry import add_noise, fundamental_with_covariance, make_scene, self_calibrate
+from ..geometry import add_noise, fundamental_with_covariance, make_scene
+from ..geometry.kruppa import _self_calibrate
 from ..geometry.scenes import skew
 from ._io import level_generator, pyplot, write_rows
 
@@ -33,6 +34,7 @@ MOTIONS = (  # (rotation axis, translation direction) of the three displacements
     ((0.5, 0.5, 1.0), (0.7, -0.5, 0.5)),
 )
 N_POINTS = 100
+ITERATIONS = 100  # self_calibrate's default budget
 
 
 def _intrinsics() -> torch.Tensor:
@@ -73,7 +75,9 @@ def run(sigmas: Sequence[float], trials: int, seed: int, out: Path, progress) ->
         Fs, covs = _fundamentals(sigma, trials, level_generator("selfcalib", seed, sigma))
         row: Dict = {"sigma": sigma}
         for mode, cov in (("weighted", covs), ("unweighted", None)):
-            err = (_params(self_calibrate(Fs, cov, image_size=IMAGE_SIZE)) - truth).abs() / truth  # (trials, 4)
+            K, moving = _self_calibrate(Fs, cov, IMAGE_SIZE, None, ITERATIONS)
+            err = (_params(K) - truth).abs() / truth  # (trials, 4)
+            row[f"moving_{mode}"] = int(moving.sum())  # self_calibrate() would warn of them
             for j, name in enumerate(PARAM_NAMES):
                 row[f"{name}_{mode}_mean"] = float(err[:, j].mean())
                 row[f"{name}_{mode}_std"] = float(err[:, j].std())
@@ -81,7 +85,8 @@ def run(sigmas: Sequence[float], trials: int, seed: int, out: Path, progress) ->
         rows.append(row)
     write_rows(rows, out / "selfcalib.csv")
     figures = _figures(rows, out)
-    settings = {"trials": trials, "points": N_POINTS, "rotation_deg": ROTATION_DEG, "seed": seed}
+    settings = {"trials": trials, "points": N_POINTS, "rotation_deg": ROTATION_DEG, "seed": seed,
+                "iterations": ITERATIONS}
     return {"rows": rows, "figures": figures, "settings": settings}
 
 
@@ -131,5 +136,12 @@ def report(result: Dict) -> str:
             # below 1e-9 both are exact up to rounding: a ratio would be noise
             cells.append(f"{w:.4f} / {u:.4f} ({w / u:.2f})" if max(w, u) > 1e-9 else f"{w:.0e} / {u:.0e}")
         lines.append(f"| {r['sigma']:g} | " + " | ".join(cells) + " |")
+    rows = result["rows"]
+    moving = {mode: sum(r[f"moving_{mode}"] for r in rows) for mode in ("weighted", "unweighted")}
+    levels = [f"{r['sigma']:g}" for r in rows if r["moving_weighted"] + r["moving_unweighted"]]
+    lines += ["", f"Problems whose Levenberg–Marquardt iteration was still moving after its {s['iterations']} "
+              f"iterations (their estimates count where it stopped; `self_calibrate` warns of them): "
+              f"{moving['weighted']} weighted and {moving['unweighted']} unweighted of {s['trials'] * len(rows)} each"
+              + (f", at σ = {', '.join(levels)} px." if levels else ".")]
     lines += [""] + [f"![{name}]({name})" for name in result["figures"]] + [""]
     return "\n".join(lines)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import warnings
 from typing import Optional, Tuple
 
 import torch
@@ -26,6 +27,7 @@ from ._checks import check_covariance, check_invertible
 from ._checks import empty as _empty
 from ._checks import check_nonzero as _check_nonzero
 from ._checks import first_bad as _first_bad
+from .epipolar import _caller_stacklevel
 from ._checks import mapped_by_vmap
 from .epipolar import _check_rank2
 
@@ -128,7 +130,8 @@ def self_calibrate(
         init: ``(B, 3, 3)`` or ``(3, 3)`` starting intrinsics, read as ``K / K[2, 2]`` (K is
             defined up to scale; finite and invertible, with positive focal lengths after that
             division). Its skew and the other entries below the diagonal are not read.
-        iterations: at most this many Levenberg–Marquardt steps (an int >= 0).
+        iterations: at most this many Levenberg–Marquardt steps (an int >= 0); a RuntimeWarning
+            says when a problem was still moving after them.
 
     Raises:
         TypeError: a tensor argument that is not a float32 or float64 tensor, ``cov_Fs`` of another
@@ -137,7 +140,8 @@ def self_calibrate(
             ``cov_Fs`` that is not symmetric positive semi-definite, a singular ``init``, a
             non-positive ``image_size`` or starting focal length, negative ``iterations``,
             residuals that are not finite at the start (a degenerate F), or (float64) Fs whose
-            residuals do not determine K at the start (pure translations, a repeated F).
+            residuals do not determine K at the start (pure translations, a repeated F) or at the
+            solution (critical motions, e.g. rotations all about one axis).
         NotImplementedError: an input that requires grad while grad mode is on (K is computed
             as a constant: the iteration runs without autograd), or a call under torch.func.vmap.
 
@@ -148,6 +152,20 @@ def self_calibrate(
         >>> [round(v, 3) for v in (K[0, 0, 0].item(), K[0, 1, 1].item(), K[0, 0, 2].item(), K[0, 1, 2].item())]
         [800.0, 800.0, 320.0, 240.0]
     """
+    K, moving = _self_calibrate(Fs, cov_Fs, image_size, init, iterations)
+    if bool(moving.any()):
+        warnings.warn(
+            f"self_calibrate(): the Levenberg-Marquardt iteration of {int(moving.sum())} of {moving.numel()} "
+            f"problems (the first: {_first_bad(moving)}) was still moving after {iterations} iterations, and their "
+            "estimates are where it stopped: raise 'iterations'",
+            RuntimeWarning, stacklevel=_caller_stacklevel())
+    return K
+
+
+def _self_calibrate(Fs: Tensor, cov_Fs: Optional[Tensor], image_size, init: Optional[Tensor],
+                    iterations: int) -> Tuple[Tensor, Tensor]:
+    """self_calibrate() without its warning: K, and the (B,) mask of the problems still moving
+    when the iterations ran out."""
     op = "self_calibrate"
     if mapped_by_vmap(Fs, cov_Fs, init):
         raise NotImplementedError(
@@ -206,8 +224,12 @@ def self_calibrate(
     # under- or overflow (Fs ~ 1e-200, covariances ~ 1e50 had stopped the iteration at its start).
     Fs = Fs / F_scale[..., None, None]
     if cov_Fs is not None:
-        cov_Fs = cov_Fs / (F_scale * F_scale)[..., None, None]
-        cov_Fs = cov_Fs / cov_Fs.abs().amax((1, 2, 3), keepdim=True).clamp_min(torch.finfo(Fs.dtype).tiny)
+        # cov_p / |F_p|², then divided by the problem's largest: in logarithms, since |F_p|²
+        # alone under- or overflows (|F| ~ 1e±160)
+        size = cov_Fs.abs().amax((-2, -1)).clamp_min(torch.finfo(Fs.dtype).tiny)  # (B, P)
+        log_w = size.log() - 2 * F_scale.log()
+        log_w = log_w - log_w.amax(1, keepdim=True)
+        cov_Fs = cov_Fs / size[..., None, None] * log_w.exp()[..., None, None]
     aspect = height / width
     Fflat = Fs.flatten(-2)  # (B, P, 9)
 
@@ -227,7 +249,7 @@ def self_calibrate(
     batched_r = torch.func.vmap(residuals)
     batched_J = torch.func.vmap(torch.func.jacfwd(residuals))
     lam = torch.full((B,), 1e-3, dtype=Fs.dtype, device=Fs.device)
-    first = True
+    first, stalled = True, None
     with torch.no_grad():
         for _ in range(iterations):
             w = (torch.func.vmap(weights)(theta, Fflat, cov_Fs)
@@ -271,4 +293,15 @@ def self_calibrate(
             stalled = (step.abs().max(-1).values < 1e-12 * (1 + theta.abs().max(-1).values)) | (lam >= 1e12)
             if bool(stalled.all()):
                 break
-    return _intrinsics(theta, scale)
+        if Fs.dtype == torch.float64 and iterations > 0:
+            # Critical motions (e.g. rotations about one axis) leave K undetermined along a curve
+            # through the solution: the Jacobian is regular at the start but not there.
+            flat = ~(torch.linalg.svdvals(batched_J(theta, Fflat))[:, -1] > 1e3 * torch.finfo(Fs.dtype).eps)
+            if bool(flat.any()):
+                raise ValueError(
+                    f"{op}(): the fundamental matrices of problem {_first_bad(flat)} do not determine the intrinsics "
+                    "at the solution (the residuals' Jacobian has rank below 4 there): critical motions, e.g. "
+                    "rotations all about one axis"
+                )
+    moving = ~stalled if stalled is not None else torch.zeros(B, dtype=torch.bool, device=Fs.device)
+    return _intrinsics(theta, scale), moving

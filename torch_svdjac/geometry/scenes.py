@@ -219,7 +219,8 @@ def make_scene(
             [torch.empty(4 * n_points, dtype=dtype).uniform_(0, width, generator=gen),
              torch.empty(4 * n_points, dtype=dtype).uniform_(0, height, generator=gen),
              torch.ones(4 * n_points, dtype=dtype)], -1)
-        Xc = (uv @ Kinv.T) * z[:, None]
+        rays = uv @ Kinv.T
+        Xc = rays / rays[:, 2:] * z[:, None]  # depth z whatever K's scale (K ~ K / K[2, 2])
         X2 = Xc @ R.T + t
         p2 = X2 @ K.T
         p2 = p2[:, :2] / p2[:, 2:]
