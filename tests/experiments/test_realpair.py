@@ -69,3 +69,17 @@ def test_covariances_positive_definite(result, key):
     assert float((a["cov_t"] @ a["t"]).norm()) < 1e-8 * float(a["cov_t"].norm())  # t in the null space of cov_t
     for d, p in ((a["d_R"], a["p_R"]), (a["d_t"], a["p_t"]), (a["d_joint"], a["p_joint"]), (a["e1"]["d"], a["e1"]["p"])):
         assert math.isfinite(d) and d >= 0 and 0.0 <= p <= 1.0
+
+
+def test_verdict_words_follow_the_trace_ratios():
+    """The verdict said "about the right size, if anything small" whatever the ratios: a run with
+    ratios 1.14 / 1.13 (the analytical covariance larger than the bootstrap's) said so too."""
+    from torch_svdjac.experiments.realpair import _size_word
+
+    def word(omega, t):
+        return _size_word({"omega_trace_ratio": omega, "t_trace_ratio": t})
+
+    assert word(0.79, 0.79) == "about the right size, if anything small"
+    assert word(1.14, 1.13) == "about the right size, if anything large"
+    assert word(0.9, 1.1) == "about the right size"
+    assert word(0.5, 0.6) == "too small" and word(1.5, 2.0) == "too large"

@@ -313,6 +313,21 @@ def report(result: Dict) -> str:
     return "\n".join(lines + [f"![{name}]({name})" for name in result["figures"]] + [""])
 
 
+def _size_word(b: Dict) -> str:
+    """How the analytical covariance compares with the bootstrap's, from the trace ratios
+    (analytical / bootstrap) of ω and t."""
+    lo, hi = sorted((b["omega_trace_ratio"], b["t_trace_ratio"]))
+    if hi < 0.7:
+        return "too small"
+    if lo > 1.3:
+        return "too large"
+    if hi < 1.0:
+        return "about the right size, if anything small"
+    if lo > 1.0:
+        return "about the right size, if anything large"
+    return "about the right size"
+
+
 def _verdict(result: Dict, k: Dict[int, float]) -> str:
     a, b, s = result["analysis"]["refined"], result["bootstrap"], result["summary"]
     ratio = min(b["omega_trace_ratio"], b["t_trace_ratio"], 1.0)
@@ -325,10 +340,12 @@ def _verdict(result: Dict, k: Dict[int, float]) -> str:
         f"({a['p_t']:.2g}) for t and **{a['d_joint']:.2f} (p = {a['p_joint']:.2g}) for (R, t) jointly**: "
         + (f"inside the 75 % region only for {', '.join(inside)}. " if inside else "outside every 75 % region. ")
         + f"Not bad luck: the bootstrap (of the 8-point estimator; the refined F's analytical covariance is of "
-        f"nearly the same size) finds the first-order covariance about the right size, if anything small (trace "
+        f"nearly the same size) finds the first-order covariance {_size_word(b)} (trace "
         f"ratios {b['omega_trace_ratio']:.2f} for ω, {b['t_trace_ratio']:.2f} for t; the noise is heavy-tailed and "
-        f"heteroscedastic), and scaled up to the bootstrap's size it still puts the truth at d = {d_boot:.2f} "
-        f"(p = {_pvalue(d_boot, 5):.2g}). The 'ground truth' is itself off by more than the covariance, because the pair "
+        f"heteroscedastic), "
+        + (f"and scaled up to the bootstrap's size it still puts the truth at d = {d_boot:.2f} (p = {_pvalue(d_boot, 5):.2g}). "
+           if ratio < 1 else "so the distance of the truth is not that of a covariance too small. ")
+        + "The 'ground truth' is itself off by more than the covariance, because the pair "
         f"is not perfectly rectified: the inliers' mean vertical disparity y1 − y2 is {s['dy_mean_px']:.3f} ± "
         f"{s['dy_sem_px']:.3f} px (mean ± standard error), {abs(s['dy_mean_px']) / s['dy_sem_px']:.0f} standard errors from "
         f"the 0 of exact rectification, and the rectified F (y1 = y2, which is R = I, t ∥ x whatever K) fits them worse "
