@@ -192,6 +192,9 @@ def test_good_sigmas_reach_the_experiments(no_runs, tmp_path):
     assert main(["realpair", "--sigmas", "0", "--out", str(tmp_path), "--no-progress"]) == 0
     assert main(["motion", "--out", str(tmp_path), "--no-progress"]) == 0  # the mode's own sigmas
     assert no_runs[:2] == [[0.0, 1e-6, 100.0], [0.0]] and no_runs[2] == cli.motion.FULL["sigmas"]
+    # -0 is 0: it had printed as "-0" and seeded another noise stream (level_generator hashes repr)
+    assert main(["selfcalib", "--sigmas=-0", "--out", str(tmp_path), "--no-progress"]) == 0
+    assert repr(no_runs[3][0]) == "0.0"
 
 
 def test_motion_too_noisy_for_a_covariance(capsys, tmp_path):

@@ -54,7 +54,7 @@ def _sigmas(text: str):
     for s in sigmas:
         if not (s == 0 or lo <= s <= hi):
             raise argparse.ArgumentTypeError(f"each noise level must be 0 or between {lo:g} and {hi:g} pixels, got {s!r}")
-    return sigmas
+    return [s + 0.0 for s in sigmas]  # -0 is 0 (the noise streams are seeded by the level's repr)
 
 
 def _out_dir(text: str) -> Path:
