@@ -19,6 +19,7 @@
 // Which entries are computed and which taken depends only on their position, so results are
 // bit-identical whatever the thread count or batch split.
 #include <atomic>
+#include <cmath>
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
@@ -195,7 +196,9 @@ class JacobianKernel {
   int64_t piece_work() const { return RB * (M_ + N_) * (K_ + M_ * N_); }  // multiply-adds, stores
 
   // Ut, V and the coupling of D2 with the tolerance of D8.
-  SVDJAC_INLINE void prepare(const Matrix<scalar_t>& x, scalar_t* scratch) const {
+  // False where the couplings overflow out of scalar_coupling's units (a singular value or a
+  // gap below ~1/max: subnormal inputs), whose Jacobian entries overflow or come out NaN.
+  SVDJAC_INLINE bool prepare(const Matrix<scalar_t>& x, scalar_t* scratch) const {
     const int64_t M = MC ? MC : M_, N = NC ? NC : N_, K = MC && NC ? std::min(MC, NC) : K_;
     Layout p = layout(scratch);
     for (int64_t i = 0; i < M; ++i)
@@ -213,11 +216,15 @@ class JacobianKernel {
         p.cp[k * K + m] = scalar_t(0.5) * (e + f) * inv;
         p.cm[k * K + m] = scalar_t(0.5) * (e - f) * inv;
       }
+    bool finite = true;
     for (int64_t k = 0; k < K; ++k) {
       const scalar_t sinv = p.rho_u[k] * inv;
       p.rho_u[k] = M > K ? sinv : scalar_t(0);
       p.rho_v[k] = N > K ? sinv : scalar_t(0);
+      finite &= std::isfinite(p.rho_u[k]) && std::isfinite(p.rho_v[k]);
     }
+    for (int64_t i = 0; i < K * K; ++i) finite &= std::isfinite(p.cp[i]) && std::isfinite(p.cm[i]);
+    return finite;
   }
 
   // Pieces [q0, q1) of the grid, q = k * groups() + g (after prepare). `work`: per-thread
@@ -410,17 +417,19 @@ class JacobianKernel {
 
 // Drivers (SVDJAC_HOT_FMA clones each): whole matrices [m0, m1) of a batch, or the pieces
 // [q0, q1) of one matrix.
+// jacobian_matrices returns the first matrix whose couplings overflow (see prepare), else -1.
 template <typename scalar_t, typename Kernel>
-SVDJAC_HOT_FMA void jacobian_matrices(const Kernel& kernel, const scalar_t* U,
+SVDJAC_HOT_FMA int64_t jacobian_matrices(const Kernel& kernel, const scalar_t* U,
                                   const scalar_t* S, const scalar_t* Vh, scalar_t* dU,
                                   scalar_t* dS, scalar_t* dVh, int64_t M, int64_t N, int64_t K,
                                   int64_t m0, int64_t m1, scalar_t* scratch, scalar_t* piece) {
   for (int64_t m = m0; m < m1; ++m) {
     const Matrix<scalar_t> x{U + m * M * K,         S + m * K,         Vh + m * K * N,
                              dU + m * M * K * M * N, dS + m * K * M * N, dVh + m * K * N * M * N};
-    kernel.prepare(x, scratch);
+    if (!kernel.prepare(x, scratch)) return m;
     kernel.run(x, scratch, 0, kernel.pieces(), piece);
   }
+  return -1;
 }
 
 template <typename scalar_t, typename Kernel>
@@ -497,8 +506,10 @@ struct Answer {
 };
 
 // The kernel on flattened contiguous factors U (b, M, K), S (b, K), Vh (b, K, N) into `out`.
-void jacobian_into(const Tensor& U, const Tensor& S, const Tensor& Vh, std::optional<double> tol,
-                   const Answer& out) {
+// Returns the first matrix whose Jacobian overflows (nothing written for it), else -1.
+int64_t jacobian_into(const Tensor& U, const Tensor& S, const Tensor& Vh, std::optional<double> tol,
+                      const Answer& out) {
+  std::atomic<int64_t> overflowed{INT64_MAX};
   const Tensor &dU = out.dU, &dS = out.dS, &dVh = out.dVh;
   const int64_t b = U.size(0), M = U.size(1), K = U.size(2), N = Vh.size(2);
   if (b > 0 && K > 0) {
@@ -513,14 +524,22 @@ void jacobian_into(const Tensor& U, const Tensor& S, const Tensor& Vh, std::opti
           // Many matrices: one task per group of matrices, scratch allocated once per task.
           for_each_chunk(b, work, [&](int64_t begin, int64_t end) {
             AlignedBuffer<scalar_t> scratch(kernel.scratch_size()), piece(kernel.piece_scratch_size());
-            jacobian_matrices<scalar_t>(kernel, u, sv, vh, du, ds, dvh, M, N, K, begin, end,
-                                        scratch.data(), piece.data());
+            const int64_t bad = jacobian_matrices<scalar_t>(kernel, u, sv, vh, du, ds, dvh, M, N, K, begin,
+                                                            end, scratch.data(), piece.data());
+            if (bad >= 0) {
+              int64_t cur = overflowed.load();
+              while (bad < cur && !overflowed.compare_exchange_weak(cur, bad)) {
+              }
+            }
           });  // (a task's scratch is about one matrix's answer at most: bounded by the batch's)
         } else {
           // One (large) matrix: its pieces in parallel.
           AlignedBuffer<scalar_t> scratch(kernel.scratch_size());
           const Matrix<scalar_t> x{u, sv, vh, du, ds, dvh};
-          kernel.prepare(x, scratch.data());
+          if (!kernel.prepare(x, scratch.data())) {
+            overflowed = 0;
+            return;
+          }
           const int64_t threads = at::get_num_threads(), G = kernel.groups();
           if (KRanges::serves(K, threads)) {
             // Whole k's, balanced: thread t takes the k's of its contiguous range from the
@@ -564,6 +583,20 @@ void jacobian_into(const Tensor& U, const Tensor& S, const Tensor& Vh, std::opti
       }
     });
   }
+  const int64_t bad = overflowed.load();
+  return bad == INT64_MAX ? -1 : bad;
+}
+
+// Refuses an answer whose matrix `bad` (flat index over the batch dims of `like`, whose last
+// `core` dims are not batch; -1: none) overflowed.
+void check_overflow(int64_t bad, const Tensor& like, int64_t core) {
+  if (bad < 0) return;
+  const at::IntArrayRef batch = like.sizes().slice(0, like.dim() - core);
+  const char* dtype = like.scalar_type() == at::kFloat ? "float32" : "float64";
+  TORCH_CHECK_VALUE(false, "svd_jacobian(): the Jacobian overflows ", dtype,
+                    batch.empty() ? std::string("") : " in the matrix at batch index " + batch_index_string(bad, batch),
+                    ": a singular value, or a gap between two, is below about 1 / (the largest ", dtype,
+                    ") (subnormal inputs); the Jacobian of c A is that of A divided by c, so scale A up");
 }
 
 // Writes zeros over the first k's of range t of `threads` (about `bytes` of dU, dS, dVh, in
@@ -593,7 +626,7 @@ std::tuple<Tensor, Tensor, Tensor> svd_jacobian(const Tensor& U_in, const Tensor
   const Tensor S = flatten_batch(S_in.detach(), 1).contiguous();
   const Tensor Vh = flatten_batch(Vh_in.detach(), 2).contiguous();
   const Answer out(U.size(0), M, N, K, U.options());
-  jacobian_into(U, S, Vh, tol, out);
+  check_overflow(jacobian_into(U, S, Vh, tol, out), U_in, 2);
   return out.shaped(U_in, 2);
 }
 
@@ -627,7 +660,7 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> svd_with_jacobian(con
     std::tie(U, S, Vh) = svdjac::svd_named(A, false, "svd_jacobian");
   }
   check_singular_values(S, K, "svd_jacobian", true);
-  jacobian_into(flatten_batch(U, 2), flatten_batch(S, 1), flatten_batch(Vh, 2), tol, out);
+  check_overflow(jacobian_into(flatten_batch(U, 2), flatten_batch(S, 1), flatten_batch(Vh, 2), tol, out), A, 2);
   const auto [dU, dS, dVh] = out.shaped(A, 2);
   return {U, S, Vh, dU, dS, dVh};
 }

@@ -89,12 +89,18 @@ def test_reference_backward_at_tiny_scale_is_the_scaled_gradient(gen, dtype, c, 
 @pytest.mark.parametrize("n", [3, 10])
 @pytest.mark.parametrize("dtype, c, gap", TINY)
 def test_jacobian_columns_of_separated_vectors_at_tiny_scale(gen, n, dtype, c, gap):
-    """dU[:, k] of a separated s_k scales as 1/c. Those of the close pair overflow here; where
-    1/gap overflows but its entries would fit, they come out inf or NaN (README, a known limit)."""
+    """dU[:, k] of a separated s_k scales as 1/c. Those of the close pair overflow here (its
+    gap c · gap is below 1 / max), so svd_jacobian refuses the call: it had returned inf and NaN
+    in their columns, which nothing flagged. The reference twin still returns the separated
+    columns (README, a known limit), and they scale as 1/c."""
     A = spectrum_matrix(gen, n, gap, dtype)
-    J1, Jc = torch_svdjac.svd_jacobian(A), torch_svdjac.svd_jacobian(A * c)
+    assert c * gap * torch.finfo(dtype).max < 1
+    with pytest.raises(ValueError, match=f"svd_jacobian\\(\\): the Jacobian overflows {str(dtype)[6:]}"):
+        torch_svdjac.svd_jacobian(A * c)
+    J1 = torch_svdjac.svd_jacobian(A)
+    torch.testing.assert_close(torch_svdjac.svd_jacobian(A * 2.0**-20).dU * 2.0**-20, J1.dU, rtol=RTOL[dtype], atol=0)
     ref = reference.svd_jacobian(*reference.svd(A * c))
-    for dU in (Jc.dU, ref[0]):
+    for dU in (ref[0],):
         assert dU[:, 2:].isfinite().all()
         scale = J1.dU[:, 2:].abs().max().item()
         torch.testing.assert_close(dU[:, 2:] * c, J1.dU[:, 2:], rtol=RTOL[dtype], atol=RTOL[dtype] * scale)

@@ -162,6 +162,27 @@ def test_fused_op_refuses_non_finite_one_matrix():
         torch_svdjac.svd_jacobian(A)
 
 
+@pytest.mark.parametrize("shape", [(3, 3), (32, 32), (40, 33), (3, 2, 4, 4), (4, 5)])
+def test_overflowing_jacobian_refused(gen, shape):
+    """A finite, well-conditioned A at subnormal scale (distinct singular values ~1e-309) has a
+    Jacobian whose entries (~1/s) overflow: it came back with NaN (inf times 0 in the
+    products), unflagged. Both operators refuse it, naming the batch index; the same A scaled
+    up is fine."""
+    A = torch.randn(shape, generator=gen, dtype=torch.float64)
+    want = r"svd_jacobian\(\): the Jacobian overflows float64" + (r" in the matrix at batch index \(2, 1\)" if A.dim() > 2 else "")
+    tiny = A * 1e3
+    if A.dim() > 2:
+        tiny[2, 1] *= 1e-312  # one matrix of the batch
+    else:
+        tiny = tiny * 1e-312
+    with pytest.raises(ValueError, match=want):
+        torch_svdjac.svd_jacobian(tiny)
+    U, S, Vh = torch.linalg.svd(tiny, full_matrices=False)
+    with pytest.raises(ValueError, match=want):
+        torch.ops.svdjac.svd_jacobian(U, S, Vh, None)
+    assert all(bool(t.isfinite().all()) for t in torch_svdjac.svd_jacobian(A * 1e-300)[3:])  # entries ~1e300 fit
+
+
 @pytest.mark.parametrize("vector_bytes", ["32", "64"])
 def test_both_vector_widths_match_reference(vector_bytes):
     """The table products use 64-byte vectors on AVX-512 machines and 32-byte ones elsewhere;
