@@ -27,9 +27,8 @@ from ._checks import check_covariance, check_invertible
 from ._checks import empty as _empty
 from ._checks import check_nonzero as _check_nonzero
 from ._checks import first_bad as _first_bad
-from .epipolar import _caller_stacklevel
 from ._checks import mapped_by_vmap
-from .epipolar import _check_rank2
+from .epipolar import _caller_stacklevel, _check_rank2
 
 __all__ = ["kruppa_residuals", "self_calibrate"]
 
