@@ -59,11 +59,15 @@ def test_fallback_above_direct_gesdd_sizes(gen, shape):
         U, S, Vh = torch_svdjac.svd(A)
     assert "aten::linalg_svd" in {e.name for e in prof.events()}  # the fallback served
     U2, S2, Vh2 = torch.linalg.svd(A, full_matrices=False)
-    assert torch.equal(S, S2)
+    # To rounding, not bitwise: each task passes its matrices as a view at an offset, and MKL's
+    # results depend on the data's alignment (on an AMD EPYC the second matrix's S differed from
+    # torch's batched call by 2.8e-14 of 91; on the Intel machine they were equal)
+    torch.testing.assert_close(S, S2, rtol=1e-13, atol=0)
     su = torch.sign((U * U2).sum(-2, keepdim=True))
     sv = torch.sign((Vh * Vh2).sum(-1, keepdim=True))
     assert torch.equal(su.mT, sv)
-    assert torch.equal(U, U2 * su) and torch.equal(Vh, Vh2 * sv)
+    torch.testing.assert_close(U, U2 * su, rtol=0, atol=1e-12)
+    torch.testing.assert_close(Vh, Vh2 * sv, rtol=0, atol=1e-12)
     A[1, 2, 1] = math.nan
     with pytest.raises(ValueError, match=r"non-finite.*batch index \(1,\)"):
         torch_svdjac.svd(A)
