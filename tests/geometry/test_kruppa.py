@@ -265,8 +265,9 @@ def test_self_calibrate_refuses_fs_that_do_not_determine_k():
     good = torch.stack([x.F for x in scenes(0)])
     repeated = torch.stack([s.F, s.F])
     for batch, i in ((torch.stack([translations, good[:2]]), 0), (torch.stack([good[:2], repeated]), 1)):
-        with pytest.raises(ValueError, match=rf"problem {i} do not determine the intrinsics"):
-            self_calibrate(batch, image_size=(640, 480))
+        for iterations in (100, 0):  # with none, the checks had been skipped (they ran inside the loop)
+            with pytest.raises(ValueError, match=rf"problem {i} do not determine the intrinsics at the start"):
+                self_calibrate(batch, image_size=(640, 480), iterations=iterations)
     self_calibrate(good[None, :2], image_size=(640, 480))  # two independent motions suffice
 
 

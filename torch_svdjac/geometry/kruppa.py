@@ -250,7 +250,7 @@ def _self_calibrate(Fs: Tensor, cov_Fs: Optional[Tensor], image_size, init: Opti
     lam = torch.full((B,), 1e-3, dtype=Fs.dtype, device=Fs.device)
     first, stalled = True, None
     with torch.no_grad():
-        for _ in range(iterations):
+        for _ in range(max(iterations, 1)):  # with iterations = 0, the start's checks only
             w = (torch.func.vmap(weights)(theta, Fflat, cov_Fs)
                  if cov_Fs is not None else torch.ones(B, 3 * P, dtype=Fs.dtype, device=Fs.device))
             r = batched_r(theta, Fflat) * w
@@ -275,6 +275,8 @@ def _self_calibrate(Fs: Tensor, cov_Fs: Optional[Tensor], image_size, init: Opti
                             "repeated or too few independent motions, or an 'init' far from plausible intrinsics"
                         )
                 first = False
+            if iterations == 0:
+                break
             H, g = J.mT @ J, J.mT @ r.unsqueeze(-1)
             cost = (r * r).sum(-1)
             Hd = H.diagonal(dim1=-2, dim2=-1)
