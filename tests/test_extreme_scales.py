@@ -99,11 +99,10 @@ def test_jacobian_columns_of_separated_vectors_at_tiny_scale(gen, n, dtype, c, g
         torch_svdjac.svd_jacobian(A * c)
     J1 = torch_svdjac.svd_jacobian(A)
     torch.testing.assert_close(torch_svdjac.svd_jacobian(A * 2.0**-20).dU * 2.0**-20, J1.dU, rtol=RTOL[dtype], atol=0)
-    ref = reference.svd_jacobian(*reference.svd(A * c))
-    for dU in (ref[0],):
-        assert dU[:, 2:].isfinite().all()
-        scale = J1.dU[:, 2:].abs().max().item()
-        torch.testing.assert_close(dU[:, 2:] * c, J1.dU[:, 2:], rtol=RTOL[dtype], atol=RTOL[dtype] * scale)
+    dU = reference.svd_jacobian(*reference.svd(A * c))[0]
+    assert dU[:, 2:].isfinite().all()
+    scale = J1.dU[:, 2:].abs().max().item()
+    torch.testing.assert_close(dU[:, 2:] * c, J1.dU[:, 2:], rtol=RTOL[dtype], atol=RTOL[dtype] * scale)
 
 
 @pytest.mark.parametrize("shape", SHAPES)

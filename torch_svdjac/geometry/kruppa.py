@@ -161,6 +161,17 @@ def self_calibrate(
     return K
 
 
+def _check_determined(J: Tensor, where: str, causes: str) -> None:
+    """ValueError naming the first problem whose residuals' Jacobian ``J (B, 3P, 4)`` (float64,
+    parameters in image widths) has rank below 4 to rounding: K is not determined there."""
+    flat = ~(torch.linalg.svdvals(J)[:, -1] > 1e3 * torch.finfo(J.dtype).eps)
+    if bool(flat.any()):
+        raise ValueError(
+            f"self_calibrate(): the fundamental matrices of problem {_first_bad(flat)} do not determine the "
+            f"intrinsics {where} (the residuals' Jacobian has rank below 4 there): {causes}"
+        )
+
+
 def _self_calibrate(Fs: Tensor, cov_Fs: Optional[Tensor], image_size, init: Optional[Tensor],
                     iterations: int) -> Tuple[Tensor, Tensor]:
     """self_calibrate() without its warning: K, and the (B,) mask of the problems still moving
@@ -267,13 +278,8 @@ def _self_calibrate(Fs: Tensor, cov_Fs: Optional[Tensor], image_size, init: Opti
                 # every K; repeated Fs): the residuals' Jacobian has rank < 4 to rounding. (In
                 # float64, from float64 Fs; well-posed problems here have s_4 >= 1e-9.)
                 if Fs.dtype == torch.float64:
-                    flat = ~(torch.linalg.svdvals(J_plain)[:, -1] > 1e3 * torch.finfo(Fs.dtype).eps)
-                    if bool(flat.any()):
-                        raise ValueError(
-                            f"{op}(): the fundamental matrices of problem {_first_bad(flat)} do not determine the "
-                            "intrinsics at the start (the residuals' Jacobian has rank below 4): pure translations, "
-                            "repeated or too few independent motions, or an 'init' far from plausible intrinsics"
-                        )
+                    _check_determined(J_plain, "at the start", "pure translations, repeated or too few independent "
+                                      "motions, or an 'init' far from plausible intrinsics")
                 first = False
             if iterations == 0:
                 break
@@ -297,12 +303,7 @@ def _self_calibrate(Fs: Tensor, cov_Fs: Optional[Tensor], image_size, init: Opti
         if Fs.dtype == torch.float64 and iterations > 0:
             # Critical motions (e.g. rotations about one axis) leave K undetermined along a curve
             # through the solution: the Jacobian is regular at the start but not there.
-            flat = ~(torch.linalg.svdvals(batched_J(theta, Fflat))[:, -1] > 1e3 * torch.finfo(Fs.dtype).eps)
-            if bool(flat.any()):
-                raise ValueError(
-                    f"{op}(): the fundamental matrices of problem {_first_bad(flat)} do not determine the intrinsics "
-                    "at the solution (the residuals' Jacobian has rank below 4 there): critical motions, e.g. "
-                    "rotations all about one axis"
-                )
+            _check_determined(batched_J(theta, Fflat), "at the solution", "critical motions, e.g. rotations all "
+                              "about one axis")
     moving = ~stalled if stalled is not None else torch.zeros(B, dtype=torch.bool, device=Fs.device)
     return _intrinsics(theta, scale), moving
