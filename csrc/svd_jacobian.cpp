@@ -52,8 +52,8 @@ bool wide_vectors() {
 const bool kWideVectors = wide_vectors();
 
 // Blocks of the answer this large or larger prefetch the next block while they are written:
-// at 32 x 32 (8 KB blocks in float64) that took 9-12 % off the call on an AVX2 machine with a
-// 32 MB L3 (in-process A/B); smaller blocks lost 4-10 % (docs/performance.md).
+// at 32 x 32 (8 KB blocks in float64) that took 5-13 % off the call on an AVX2 machine with a
+// 32 MB L3 (in-process A/B); smaller blocks lost 4-12 % (docs/performance.md).
 constexpr int64_t kPrefetchBlockBytes = 8192;
 
 // out[r * ldo + c] = sum_m coef[r * K + m] R[m * ldr + c] for r < RB, c < V W, with W lanes of
